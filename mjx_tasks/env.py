@@ -25,7 +25,7 @@ from mujoco import mjx
 
 from mjx_tasks import arm as arm_lib
 from mjx_tasks import controller as osc
-from mjx_tasks import paths, predicates, scene
+from mjx_tasks import paths, predicates, scene, scene_distractors
 from mjx_tasks.suites import SETTLE_ACTION, SETTLE_STEPS, get_suite, parse_tasks
 
 ACTION_DIM = 7
@@ -113,7 +113,9 @@ class LiberoEnv:
         self.eef_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, self.robot["eef_site"])
         self.init_qpos_nominal = np.asarray(self.robot["init_qpos"])
         self.goals = predicates.build_table(m, [s["predicates"] for s in self.specs])
-        init = [np.load(paths.task_dir(config.suite) / f"{t:02d}_init.npy") for t in task_ids]
+        # Stored states widened by the parked pose of any distractors in the scene (layout perturbations).
+        init = [scene_distractors.pad_states(np.load(paths.task_dir(config.suite) / f"{t:02d}_init.npy"), m)
+                for t in task_ids]
         n = min(len(x) for x in init)
         self.init_states = np.stack([x[:n] for x in init])            # [T, 50, 1 + nq + nv]
         if self.init_states.shape[-1] != 1 + m.nq + m.nv:
@@ -186,7 +188,7 @@ class LiberoEnv:
             geom_xpos=jnp.asarray(self._geom_xpos)[task], geom_xmat=jnp.asarray(self._geom_xmat)[task])
         data = mjx.forward(self.world_model(jnp.asarray(task, jnp.int32), pert.get("model")), data)
         q = data.qpos[self.arm.qpos_adr]
-        cstate = osc.initial_state(self.osc, q)._replace(goal_rot=jnp.asarray(self._reset_goal_rot, jnp.float32))
+        cstate = osc.initial_state(self.osc, q)._replace(goal_rot=self._cache_goal_rot(pert))
         target = jnp.asarray(pert.get("nullspace_target", self.init_qpos_nominal), jnp.float32)
         zero, false = jnp.zeros((), jnp.float32), jnp.zeros((), bool)
         metrics = {"atoms": jnp.zeros(self.goals.kind.shape[1], bool), "nan_qpos": false,
@@ -225,6 +227,22 @@ class LiberoEnv:
         fields.update(overrides or {})
         return self.mx.tree_replace(fields)
 
+    def _cache_pose(self, pert: dict[str, Any]) -> jax.Array:
+        """Arm + finger pose robosuite's controller cached at env.reset(): the robot's init pose, which a
+        robot-init perturbation moves (its "reset_qpos", perturbations/init.py)."""
+        q = jnp.asarray(self._q_nominal, jnp.float32)
+        return q.at[:7].set(jnp.asarray(pert["reset_qpos"], jnp.float32)) if "reset_qpos" in pert else q
+
+    def _cache_goal_rot(self, pert: dict[str, Any]) -> jax.Array:
+        """The OSC orientation goal at the cached pose (the precomputed nominal one where it is nominal, so
+        an unmoved pose stays bit for bit the unperturbed env)."""
+        nominal = jnp.asarray(self._reset_goal_rot, jnp.float32)
+        if "reset_qpos" not in pert:
+            return nominal
+        q = self._cache_pose(pert)
+        moved = arm_lib.site_frame(self.arm, q)[1].astype(jnp.float32)
+        return jnp.where(jnp.all(q == jnp.asarray(self._q_nominal, jnp.float32)), nominal, moved)
+
     def physics_step(self, state: State, action: jax.Array) -> State:
         action = jnp.asarray(action)
         if action.shape != (ACTION_DIM,):
@@ -234,7 +252,7 @@ class LiberoEnv:
         # robosuite quirk, reproduced: its controller caches the robot state at env.reset() (the nominal
         # pose, at rest) and `set_init_state` does not refresh that cache, so the first control step
         # after loading a state sets its goal, and runs its first substep, from the cached state.
-        q_nominal = jnp.asarray(self._q_nominal, jnp.float32)
+        q_nominal = self._cache_pose(state.perturbation)
         mx = self.world_model(state.task, state.perturbation.get("model"))
         q = state.data.qpos[self.arm.qpos_adr]
         cstate = osc.set_goal(self.osc, state.osc, jnp.where(state.osc_stale, q_nominal, q), action)
