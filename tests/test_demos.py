@@ -1,0 +1,117 @@
+"""Demo shards: written and read back identically; bad data fails clearly; a short MJX generation."""
+from __future__ import annotations
+
+import json
+import math
+import shutil
+
+import numpy as np
+import pytest
+
+from mjx_tasks import demos
+
+
+def _episode(rng, task: int, T: int, R: int, K: int, cams=("agentview", "wrist")) -> demos.Episode:
+    nf = math.ceil(T / K)
+    return demos.Episode(task=task, init=int(rng.integers(50)), success=True,
+                         proprio=rng.standard_normal((T, 8)).astype(np.float32),
+                         actions=rng.uniform(-1, 1, (T, 7)).astype(np.float32),
+                         images={c: rng.integers(0, 256, (nf, R, R, 3), np.uint8) for c in cams})
+
+
+def _write(tmp_path, R=16, K=2, n=5, shard_episodes=2, seed=0):
+    rng = np.random.default_rng(seed)
+    w = demos.ShardWriter(tmp_path / "d", ("agentview", "wrist"), R, K, shard_episodes)
+    t0 = w.task_index("libero_spatial", 3, "pick up the bowl")
+    t1 = w.task_index("libero_object", 0, "pick up the soup")
+    eps = [_episode(rng, [t0, t1][i % 2], int(rng.integers(3, 12)), R, K) for i in range(n)]
+    for e in eps:
+        w.add(e, keep=True)
+    w.add(_episode(rng, t0, 4, R, K), keep=False)           # a failed episode: counted, not stored
+    w.flush()
+    return w, eps
+
+
+def test_roundtrip_identical(tmp_path):
+    w, eps = _write(tmp_path)
+    ds = demos.DemoSet(tmp_path / "d")
+    assert len(ds.shards) == 3 and ds.counts["libero_spatial/3"] == {"attempted": 4, "kept": 3}
+    K, chunk = 2, 4
+    assert len(ds) == sum(math.ceil(len(e.actions) / K) for e in eps)
+    out = ds.get(np.arange(len(ds)), chunk)
+    f = 0
+    for e in eps:
+        T = len(e.actions)
+        for j in range(math.ceil(T / K)):
+            s = j * K
+            np.testing.assert_array_equal(out["images"][f, 0], e.images["agentview"][j])
+            np.testing.assert_array_equal(out["images"][f, 1], e.images["wrist"][j])
+            np.testing.assert_array_equal(out["proprio"][f], e.proprio[s])
+            rows = np.minimum(np.arange(s, s + chunk), T - 1)     # past the end: last action repeated
+            np.testing.assert_array_equal(out["actions"][f], e.actions[rows])
+            assert out["task"][f] == e.task
+            f += 1
+    assert ds.instructions == ["pick up the bowl", "pick up the soup"]
+    # Two directories concatenate, task ids offset.
+    w2, eps2 = _write(tmp_path / "b", seed=1)
+    both = demos.DemoSet([tmp_path / "d", tmp_path / "b" / "d"])
+    assert len(both) == len(ds) + len(demos.DemoSet(tmp_path / "b" / "d"))
+    assert both.get(np.array([len(ds)]), 1)["task"][0] == 2 + eps2[0].task
+
+
+def test_missing_shard_fails_clearly(tmp_path):
+    _write(tmp_path)
+    shutil.rmtree(tmp_path / "d" / "shard_00001")
+    with pytest.raises(demos.DemoError, match="shard_00001.*missing"):
+        demos.DemoSet(tmp_path / "d")
+
+
+def test_wrong_image_shape_fails_clearly(tmp_path):
+    _write(tmp_path)
+    f = tmp_path / "d" / "shard_00000" / "wrist.npy"
+    im = np.load(f)
+    np.save(f, im[:, :8])                                      # 16 x 16 -> 8 x 16
+    with pytest.raises(demos.DemoError, match=r"wrist images are uint8\[.*8, 16, 3\].*index says"):
+        demos.DemoSet(tmp_path / "d")
+    idx = json.loads((tmp_path / "d" / "index.json").read_text())
+    idx["format"] = "other"
+    (tmp_path / "d" / "index.json").write_text(json.dumps(idx))
+    with pytest.raises(demos.DemoError, match="format"):
+        demos.DemoSet(tmp_path / "d")
+    with pytest.raises(demos.DemoError, match="no index.json"):
+        demos.DemoSet(tmp_path / "nothing")
+
+
+def test_writer_rejects_bad_episode(tmp_path):
+    w = demos.ShardWriter(tmp_path / "d", ("agentview",), 16, 2)
+    t = w.task_index("libero_spatial", 0, "x")
+    ep = _episode(np.random.default_rng(0), t, 5, 8, 2, cams=("agentview",))   # 8 px, writer says 16
+    with pytest.raises(demos.DemoError, match="agentview images"):
+        w.add(ep, keep=True)
+
+
+def test_axis_angle_matches_rotation():
+    import jax.numpy as jnp
+
+    ang, axis = 0.7, np.array([1.0, 2.0, -0.5]) / np.linalg.norm([1.0, 2.0, -0.5])
+    q = np.concatenate([axis * np.sin(ang / 2), [np.cos(ang / 2)]])             # xyzw
+    np.testing.assert_allclose(np.asarray(demos.quat_to_axis_angle(jnp.asarray(q))), axis * ang, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(demos.quat_to_axis_angle(jnp.array([0.0, 0, 0, 1]))), 0.0)
+
+
+def test_generate_short_mjx(tmp_path):
+    """Two worlds of one libero_spatial task, 6 control steps, images every 3: the shard holds what
+    the renderer and the expert produced (failed episodes kept: 6 steps cannot succeed)."""
+    w = demos.ShardWriter(tmp_path / "g", ("agentview", "wrist"), 32, 3, shard_episodes=8)
+    demos.generate("libero_spatial", [0], 2, w, worlds=2, max_steps=6, keep_failed=True, show_progress=False)
+    w.flush()
+    assert w.counts["libero_spatial/0"] == {"attempted": 2, "kept": 2}
+    ds = demos.DemoSet(tmp_path / "g")
+    assert len(ds) == 4                                       # 2 episodes x ceil(6 / 3) frames
+    b = ds.get(np.arange(4), 8)
+    assert b["images"].shape == (4, 2, 32, 32, 3) and b["images"].std() > 5   # rendered, not blank
+    assert np.isfinite(b["actions"]).all() and np.abs(b["actions"]).max() <= 1.0 + 1e-6
+    assert np.abs(b["actions"][:, :, :3]).max() > 1e-3          # the expert moves the arm
+    # The stored proprio of the first step is the reset observation's (eef near the nominal pose).
+    assert 0.0 < b["proprio"][0, 2] < 1.5
+    assert ds.instructions[0] == ds.tasks[0]["instruction"] and ds.tasks[0]["task"] == 0
