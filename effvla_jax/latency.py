@@ -113,6 +113,7 @@ def profile(cfg: policy.PolicyConfig, dtype: str = "bfloat16", runs: int = 100, 
     t0 = time.perf_counter()
     out = jax.block_until_ready(act(params, cfg, obs, key))
     compile_s = time.perf_counter() - t0
+    flops = compiled_flops(act, params, cfg, obs, key)
     times, out = time_fn(lambda: act(params, cfg, obs, key), runs, warmup)
     chunk, aux = out
     if chunk.shape != (1, cfg.chunk, cfg.action_dim) or not bool(jnp.all(jnp.isfinite(chunk))):
@@ -121,10 +122,23 @@ def profile(cfg: policy.PolicyConfig, dtype: str = "bfloat16", runs: int = 100, 
            **_summary(times), "params": policy.count_params(params), "runs": runs, "warmup": warmup,
            "compile_s": compile_s, "attn_impl": cfg.language.attn_impl,
            "head_attn_impl": cfg.head.attn_impl or cfg.language.attn_impl,
-           "scan_layers": cfg.language.scan_layers, "batch": 1, "chunk": cfg.chunk}
+           "scan_layers": cfg.language.scan_layers, "batch": 1, "chunk": cfg.chunk, "flops": flops}
+    if flops:
+        res["tflop_per_s"] = flops / (res["mean_ms"] * 1e-3) / 1e12
     if "decode_steps" in aux:
         res["decode_steps"] = int(aux["decode_steps"])
     return res
+
+
+def compiled_flops(fn, *args) -> float | None:
+    """FLOPs of one call as XLA's cost analysis counts them (None where the backend gives none);
+    with the mean time this gives the achieved TFLOP/s, i.e. how far a cell is from compute-bound."""
+    try:
+        cost = fn.lower(*args).compile().cost_analysis()
+        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+        return float(cost.get("flops")) if cost and cost.get("flops") else None
+    except Exception:  # cost analysis is best-effort diagnostics, never a reason to fail a timing
+        return None
 
 
 def prefix_forward(params: policy.Params, cfg: policy.PolicyConfig, obs: dict):
@@ -137,22 +151,35 @@ def prefix_forward(params: policy.Params, cfg: policy.PolicyConfig, obs: dict):
 
 
 def profile_prefix(cfg: policy.PolicyConfig, dtype: str = "bfloat16", runs: int = 100, warmup: int = 10,
-                   *, attn_impl: str = "auto", scan_layers: bool | None = None, seed: int = 0) -> dict:
-    """Latency of the V+L prefix (no head), for the comparison against HF transformers."""
+                   *, attn_impl: str = "auto", scan_layers: bool | None = None, seed: int = 0,
+                   outputs: str = "kv") -> dict:
+    """Latency of the V+L prefix (no head), for the comparison against HF transformers.
+    outputs "kv": returns the hidden states and every layer's KV cache (what HF returns with
+    use_cache=True); "scalar": the same computation reduced to one number."""
     cfg = prepare(dataclasses.replace(cfg, proprio_dim=0), dtype, attn_impl, scan_layers)
     params = random_params(cfg, seed)
     params = {k: v for k, v in params.items() if k != "head"}
     obs = latency_obs(cfg, 1, seed)
-    fn = jax.jit(prefix_forward, static_argnums=1)
+    def reduced(params, cfg, obs):
+        # The same work with one scalar out: if this is much faster, the cost is in the outputs.
+        hidden, kvs = prefix_forward(params, cfg, obs)
+        return hidden.astype(jnp.float32).sum() + sum(k.astype(jnp.float32).sum() + v.astype(jnp.float32).sum()
+                                                      for k, v in kvs)
+
+    fn = jax.jit(reduced if outputs == "scalar" else prefix_forward, static_argnums=1)
     t0 = time.perf_counter()
     jax.block_until_ready(fn(params, cfg, obs))
     compile_s = time.perf_counter() - t0
+    flops = compiled_flops(fn, params, cfg, obs)
     times, _ = time_fn(lambda: fn(params, cfg, obs), runs, warmup)
-    return {"substrate": "prefix", "scale": cfg.scale, "dtype": cfg.compute_dtype, "impl": "jax",
-            **_summary(times), "params": policy.count_params(params), "runs": runs, "warmup": warmup,
-            "compile_s": compile_s, "attn_impl": cfg.language.attn_impl,
-            "scan_layers": cfg.language.scan_layers, "batch": 1,
-            "prefix_tokens": cfg.num_vision_tokens + cfg.max_text_tokens}
+    res = {"substrate": "prefix", "scale": cfg.scale, "dtype": cfg.compute_dtype, "impl": "jax",
+           **_summary(times), "params": policy.count_params(params), "runs": runs, "warmup": warmup,
+           "compile_s": compile_s, "attn_impl": cfg.language.attn_impl,
+           "scan_layers": cfg.language.scan_layers, "batch": 1, "prefix_outputs": outputs,
+           "prefix_tokens": cfg.num_vision_tokens + cfg.max_text_tokens, "flops": flops}
+    if flops:
+        res["tflop_per_s"] = flops / (res["mean_ms"] * 1e-3) / 1e12
+    return res
 
 
 # ----------------------------------------------------------------------------- records / CLI
@@ -165,10 +192,11 @@ def git_commit() -> str:
         return "unknown"
 
 
-def record(result: dict, command: str) -> dict:
+def record(result: dict, command: str, tag: str | None = None) -> dict:
     """A benchmark record: the result plus device, date, git_commit, command (DESIGN.md)."""
     dev = jax.devices()[0]
-    return {"device": getattr(dev, "device_kind", str(dev)), "date": datetime.datetime.now(
+    extra = {"tag": tag, "xla_flags": os.environ.get("XLA_FLAGS", "")} if tag else {}
+    return {**extra, "device": getattr(dev, "device_kind", str(dev)), "date": datetime.datetime.now(
         datetime.timezone.utc).isoformat(timespec="seconds"), "git_commit": git_commit(),
         "command": command, "jax": jax.__version__, **result}
 
@@ -215,6 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--scan-layers", action="store_true", help="lax.scan over LM layers")
     ap.add_argument("--prefix", action="store_true", help="also time the V+L prefix alone")
     ap.add_argument("--out", help="append one JSON line per measurement to this file")
+    ap.add_argument("--tag", default=None, help="label stored in every record (e.g. the XLA flags tried)")
     return ap
 
 
@@ -229,13 +258,14 @@ def main(argv: list[str] | None = None, command: str | None = None) -> list[dict
         cfg = scales.make_config(sub, scale)
         r = profile(cfg, args.dtype, args.runs, args.warmup, attn_impl=args.attn_impl,
                     scan_layers=args.scan_layers or None, head_attn_impl=args.head_attn_impl)
-        results.append(record(r, command))
+        results.append(record(r, command, args.tag))
         print(format_table(results[-1:]).splitlines()[-1], flush=True)
     if args.prefix:
         scale = todo[0][1] if args.scale in scales.OURS else "l/l/l"
-        r = profile_prefix(scales.make_config("effvla", scale), args.dtype, args.runs, args.warmup,
-                           attn_impl=args.attn_impl, scan_layers=args.scan_layers or None)
-        results.append(record(r, command))
+        for outputs in ("kv", "scalar"):
+            r = profile_prefix(scales.make_config("effvla", scale), args.dtype, args.runs, args.warmup,
+                               attn_impl=args.attn_impl, scan_layers=args.scan_layers or None, outputs=outputs)
+            results.append(record(r, command, args.tag))
     print()
     print(format_table(results))
     if args.out:

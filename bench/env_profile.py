@@ -1,0 +1,113 @@
+"""Where a control step's time goes, on a LIBERO scene: the env's physics step taken apart.
+
+    python bench/env_profile.py --worlds 4096 --out bench/results/env_profile.jsonl
+
+Each part runs `steps` control steps (25 substeps each) over N worlds inside one jitted scan:
+  mjx_shared   bare mjx.step with one shared model and constant ctrl (the naive pipeline)
+  mjx_world    the same, through each world's own model (per-world fixture body_pos / body_quat)
+  controller   the JAX OSC controller + RNE bias + gripper, 25 times per step, no physics
+  env          BatchedEnv.step without rendering (all of the above + goals + bookkeeping)
+Records: one per part, with env_steps_per_s and ms per control step.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", "0.5")
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+from mujoco import mjx  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from mjx_tasks import arm as arm_lib  # noqa: E402
+from mjx_tasks import controller as osc  # noqa: E402
+from mjx_tasks.batched import BatchedEnv  # noqa: E402
+from mjx_tasks.env import EnvConfig, LiberoEnv  # noqa: E402
+
+PARTS = ("mjx_shared", "mjx_world", "controller", "env")
+
+
+def _time(fn, arg, repeats: int) -> float:
+    jax.block_until_ready(fn(arg))
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        out = fn(arg)
+    jax.block_until_ready(out)
+    return (time.perf_counter() - t0) / repeats
+
+
+def part_fn(name: str, benv: BatchedEnv, steps: int, actions: jax.Array):
+    env = benv.env
+    sub = env.substeps
+
+    if name in ("mjx_shared", "mjx_world"):
+        def world(task, data):
+            mx = env.mx if name == "mjx_shared" else env.world_model(task)
+            return jax.lax.fori_loop(0, sub * steps, lambda i, d: mjx.step(mx, d), data)
+
+        return jax.jit(lambda s: jax.vmap(world)(s.task, s.data).qpos)
+    if name == "controller":
+        def world(state, a):
+            q, qd = state.data.qpos[env.arm.qpos_adr], state.data.qvel[env.arm.dof_adr]
+            cs = osc.set_goal(env.osc, state.osc, q, a)
+
+            def body(i, carry):
+                cs, acc = carry
+                qq = q + 1e-4 * i  # varied so nothing is hoisted out of the loop
+                bias = arm_lib.bias_force(env.arm, qq, qd)[:7]
+                tau = osc.arm_torques(env.osc, cs, qq, qd, state.nullspace_target, bias)
+                cs, grip = osc.gripper_ctrl(env.osc, cs, a[6])
+                return cs, acc + tau.sum() + grip.sum()
+
+            return jax.lax.fori_loop(0, sub * steps, body, (cs, 0.0))[1]
+
+        return jax.jit(lambda s: jax.vmap(world)(s, actions[0]))
+    if name == "env":
+        def run(s):
+            return jax.lax.scan(lambda s, a: (benv.step(s, a, render=False), None), s, actions)[0].data.qpos
+        return jax.jit(run)
+    raise ValueError(f"unknown part {name!r}; choose from {PARTS}")
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--worlds", default="4096")
+    p.add_argument("--parts", default=",".join(PARTS))
+    p.add_argument("--steps", type=int, default=8)
+    p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--suite", default="libero_spatial")
+    p.add_argument("--out", default=None)
+    a = p.parse_args(argv)
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                            cwd=Path(__file__).parent).stdout.strip() or "unknown"
+    meta = {"device": jax.devices()[0].device_kind, "date": datetime.date.today().isoformat(), "git_commit": commit,
+            "command": "python bench/env_profile.py " + " ".join(sys.argv[1:] if argv is None else argv)}
+    for n in [int(x) for x in a.worlds.split(",")]:
+        env = LiberoEnv(EnvConfig(suite=a.suite), num_worlds=n)
+        benv = BatchedEnv(env, render=None)
+        tasks = jnp.arange(n) % len(env.task_ids)
+        state = jax.jit(lambda k: benv.reset(k, tasks, jnp.zeros(n, jnp.int32), render=False))(jax.random.PRNGKey(0))
+        actions = 0.3 * jax.random.uniform(jax.random.PRNGKey(1), (a.steps, n, 7), minval=-1.0, maxval=1.0)
+        for name in a.parts.split(","):
+            t0 = time.perf_counter()
+            dt = _time(part_fn(name, benv, a.steps, actions), state, a.repeats)
+            rec = {**meta, "worlds": n, "part": name, "steps": a.steps, "ms_per_control_step": 1e3 * dt / a.steps,
+                   "env_steps_per_s": round(n * a.steps / dt, 1), "wall_s_incl_compile": time.perf_counter() - t0}
+            print(json.dumps(rec), flush=True)
+            if a.out:
+                Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+                with open(a.out, "a") as f:
+                    f.write(json.dumps(rec) + "\n")
+
+
+if __name__ == "__main__":
+    main()
