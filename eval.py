@@ -1,11 +1,24 @@
-"""Evaluate a policy on LIBERO suites in the batched MJX-warp simulator.
+"""Evaluate a policy on LIBERO / LIBERO-Plus in the batched MJX-warp simulator.
 
-    python eval.py                                   # libero_spatial, every task x 50 init states (GPU)
-    python eval.py --suite libero_goal --tasks 0-3 --episodes 10 --policy random --seed 1
+    python eval.py                                        # LIBERO-Plus: 4 suites x 7 axes x 5 levels x 70 episodes (GPU)
+    python eval.py --grid libero                          # plain LIBERO: 4 suites x 10 tasks x 50 init states
+    python eval.py --policy expert --suite libero_10 --episodes 50      # one suite, unperturbed, 50 per task
+    python eval.py --policy effvla:sim --suites libero_spatial --axes camera,noise --levels 1,3,5
+    python eval.py --policy ckpt:runs/train/ckpt --video 1 --rerun runs/x.rrd
+    python eval.py --policy mypkg.policy:MyPolicy --obs-format libero  # any numpy policy (host callback)
     python eval.py latency --substrate effvla --scale l/l/l --dtype bf16
+    python eval.py fidelity --suite libero_spatial --task 0
 
-On a CPU-only machine the defaults shrink to a smoke-sized run (2 tasks, 1 episode each, 16 steps).
-Prints a per-task success table and writes it, with every episode, as JSON (`--out`).
+Policies: expert (privileged scripted expert), zero, random, ckpt:PATH (an effvla_jax checkpoint),
+SUBSTRATE:SCALE (a randomly initialised effvla_jax substrate, e.g. effvla:sim, for timing a model in the
+loop), package.module:callable (numpy in / numpy out, see mjx_tasks/external_policy.py).
+Observation conventions: --obs-format (mjx_tasks/obs_format.py: orientation, size, proprio layout).
+
+Results go to runs/<name>/ (default name from grid, policy and seed): config.json, cells.jsonl (one line
+per finished cell; re-running the same command resumes and skips finished cells), tables.md (per suite
+and per axis, pooled, binomial SE), table_*.csv, table_axis.png, summary.json, videos/.
+On a CPU-only machine the defaults shrink to a smoke run (libero_spatial tasks 0,1 x 1 episode, 16 steps,
+2 worlds); pass grid flags to change it.
 """
 from __future__ import annotations
 
@@ -13,9 +26,14 @@ import argparse
 import datetime
 import json
 import os
+import re
 import subprocess
 import sys
+import time
 from pathlib import Path
+
+ROOT = Path(__file__).parent
+BASIC_POLICIES = ("expert", "zero", "random")
 
 
 def _on_gpu() -> bool:
@@ -27,93 +45,9 @@ def _on_gpu() -> bool:
 def _git_commit() -> str:
     try:
         return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).parent, check=True).stdout.strip()
+                              cwd=ROOT, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
-
-
-def parse_args(argv: list[str]) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--suite", default="libero_spatial")
-    p.add_argument("--tasks", default=None, help="task indices, e.g. '0,2,5-9' (default: all; CPU: 0,1)")
-    p.add_argument("--episodes", type=int, default=None, help="init states per task (default 50; CPU: 1)")
-    p.add_argument("--policy", default="zero", choices=["zero", "random"])
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--worlds", type=int, default=None,
-                   help="worlds per batch (default: all episodes of a scene in one batch; CPU: 2)")
-    p.add_argument("--max-steps", type=int, default=None, help="cap on control steps (default: suite horizon; CPU: 16)")
-    p.add_argument("--out", default=None, help="results JSON (default runs/eval-<suite>-<policy>-<time>/results.json)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    return p.parse_args(argv)
-
-
-def main(argv: list[str] | None = None) -> dict:
-    argv = sys.argv[1:] if argv is None else argv
-    if argv and argv[0] == "latency":
-        from effvla_jax import latency
-
-        return latency.main(argv[1:])
-    a = parse_args(argv)
-    from mjx_tasks import rollout
-    from mjx_tasks.batched import BatchedEnv
-    from mjx_tasks.env import EnvConfig, LiberoEnv
-    from mjx_tasks.suites import get_suite, parse_tasks
-
-    suite = get_suite(a.suite)
-    gpu = _on_gpu()
-    tasks = parse_tasks(a.tasks if a.tasks is not None else (None if gpu else "0,1"), suite)
-    episodes = a.episodes if a.episodes is not None else (50 if gpu else 1)
-    max_steps = a.max_steps if a.max_steps is not None else (None if gpu else 16)
-    if episodes < 1:
-        raise SystemExit("--episodes must be >= 1")
-    if not gpu and a.tasks is None:
-        print("[eval] no GPU: running a smoke-sized batch (2 tasks x 1 episode, 16 steps); "
-              "pass --tasks/--episodes/--max-steps to change it", file=sys.stderr)
-    policy = {"zero": rollout.zero_policy, "random": rollout.random_policy}[a.policy]()
-
-    # Tasks that share a scene run in one env (one batch); others get an env each.
-    from mjx_tasks.env import _load_task
-
-    by_scene: dict[str, list[int]] = {}
-    for t in tasks:
-        by_scene.setdefault(_load_task(a.suite, t)["scene"], []).append(t)
-    records, wall, steps = [], 0.0, 0
-    instructions = {}
-    for scene_tasks in by_scene.values():
-        n_jobs = len(scene_tasks) * episodes
-        worlds = a.worlds or (n_jobs if gpu else min(2, n_jobs))
-        env = LiberoEnv(EnvConfig(suite=a.suite, tasks=tuple(scene_tasks)), num_worlds=worlds)
-        if episodes > env.num_init_states:
-            raise SystemExit(f"--episodes {episodes} > the {env.num_init_states} fixed init states per task")
-        instructions.update(zip(scene_tasks, env.instructions))
-        benv = BatchedEnv(env, render=None)
-        jobs = [(ti, e) for ti in range(len(scene_tasks)) for e in range(episodes)]
-        recs, stats = rollout.run_episodes(benv, policy, jobs, seed=a.seed, max_steps=max_steps,
-                                           show_progress=not a.quiet)
-        records += recs
-        wall += stats["wall_s"]
-        steps += stats["env_steps"]
-    per_task = {}
-    for t in tasks:
-        r = [x for x in records if x["task"] == t]
-        per_task[t] = {"instruction": instructions[t], "episodes": len(r), "successes": sum(x["success"] for x in r)}
-    total = sum(v["successes"] for v in per_task.values())
-    result = {
-        "suite": a.suite, "policy": a.policy, "seed": a.seed, "tasks": tasks, "episodes_per_task": episodes,
-        "max_steps": max_steps, "success_rate": total / max(1, len(records)), "per_task": per_task,
-        "episodes": records, "wall_s": wall, "env_steps_per_s": steps / wall if wall else None,
-        "device": _device_name(), "git_commit": _git_commit(), "date": datetime.date.today().isoformat(),
-        "command": "python eval.py " + " ".join(argv),
-    }
-    print(format_table(result))
-    out = Path(a.out) if a.out else Path("runs") / (
-        f"eval-{a.suite}-{a.policy}-{datetime.datetime.now():%Y%m%d-%H%M%S}") / "results.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".tmp")
-    tmp.write_text(json.dumps(result, indent=1))
-    os.replace(tmp, out)
-    print(f"results written to {out}")
-    return result
 
 
 def _device_name() -> str:
@@ -122,17 +56,305 @@ def _device_name() -> str:
     return jax.devices()[0].device_kind
 
 
-def format_table(result: dict) -> str:
-    lines = [f"{result['suite']} — policy {result['policy']}, seed {result['seed']}",
-             f"{'task':>4}  {'success':>9}  instruction", "-" * 72]
-    for t, v in result["per_task"].items():
-        rate = v["successes"] / max(1, v["episodes"])
-        lines.append(f"{t:>4}  {v['successes']:>3}/{v['episodes']:<3} {rate:>4.0%}  {v['instruction'][:55]}")
-    lines.append("-" * 72)
-    n = len(result["episodes"])
-    lines.append(f"{'all':>4}  {sum(v['successes'] for v in result['per_task'].values()):>3}/{n:<3} "
-                 f"{result['success_rate']:>4.0%}  ({result['wall_s']:.1f} s, {result['env_steps_per_s']:.1f} env steps/s)")
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    g = p.add_argument_group("grid")
+    g.add_argument("--grid", default="libero-plus", choices=["libero-plus", "libero"],
+                   help="default cell set: libero-plus (7 axes x levels 1-5, 70 episodes per cell) or libero "
+                        "(unperturbed, 50 init states per task)")
+    g.add_argument("--suites", default=None, help="comma list or 'all' (default: the 4 LIBERO eval suites)")
+    g.add_argument("--suite", default=None, help="one suite (same as --suites SUITE)")
+    g.add_argument("--axes", default=None,
+                   help="comma list of camera,init,noise,light,background,layout,language, 'none' (unperturbed) "
+                        "or 'all'")
+    g.add_argument("--levels", default="1-5", help="perturbation levels, e.g. '1-5' or '1,3,5'")
+    g.add_argument("--modes", default="", help="axis variants, e.g. 'init=reference,layout=shift'")
+    g.add_argument("--episodes-per-cell", type=int, default=None,
+                   help="episodes per (suite, axis, level) cell, spread over the tasks (default 70; unperturbed: "
+                        "50 per task)")
+    g.add_argument("--episodes", type=int, default=None, help="episodes per task (sets --episodes-per-cell)")
+    g.add_argument("--tasks", default=None, help="task indices, e.g. '0,2,5-9' (default: all)")
+    g.add_argument("--max-steps", type=int, default=None, help="cap on control steps (default: suite horizon)")
+    pp = p.add_argument_group("policy")
+    pp.add_argument("--policy", default="expert",
+                    help="expert | zero | random | ckpt:PATH | SUBSTRATE:SCALE (e.g. effvla:sim) | module:callable")
+    pp.add_argument("--obs-format", default=None,
+                    help="image orientation / size / proprio the policy expects (mjx_tasks/obs_format.py): "
+                         "effvla (default for our models), libero (rot180-224-eef8, default for module:callable), "
+                         "libero-256, robosuite, or ORIENT-SIZE[-PROPRIO]")
+    pp.add_argument("--replan", type=int, default=None, help="execute this many actions of each chunk, then re-plan")
+    pp.add_argument("--render-size", type=int, default=None, help="render resolution (default: the obs format's)")
+    r = p.add_argument_group("run")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--max-worlds", type=int, default=None, help="worlds per batch (default 4096 on GPU, 2 on CPU)")
+    r.add_argument("--worlds", type=int, default=None, help=argparse.SUPPRESS)   # old name of --max-worlds
+    r.add_argument("--devices", type=int, default=None, help="local devices to split worlds over (default: all)")
+    r.add_argument("--name", default=None, help="run directory runs/<name> (default from grid, policy and seed)")
+    r.add_argument("--runs-dir", default="runs")
+    r.add_argument("--out", default=None, help="also write the summary JSON here")
+    r.add_argument("--video", type=int, default=0, metavar="N", help="mp4s of N episodes per cell (runs/<name>/videos)")
+    r.add_argument("--rerun", default=None, metavar="PATH.rrd", help="log the sampled episodes (--video N, or 1) to rerun")
+    r.add_argument("--record", default=None, help="append one JSON line per task of unperturbed cells (bench records)")
+    r.add_argument("--bench-record", default=None,
+                   help="append one summary record (policy, episodes, wall_s, env_steps_per_s, gpu_mem_gb) here")
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p.parse_args(argv)
+
+
+def resolve_grid(a: argparse.Namespace, gpu: bool) -> dict:
+    """The grid from the flags, validated (ValueError with a clear message on bad input)."""
+    from mjx_tasks import grid
+    from mjx_tasks.suites import EVAL_SUITES, get_suite, parse_tasks
+    from perturbations import cells as pcells
+
+    explicit = any(x is not None for x in (a.suites, a.suite, a.axes, a.tasks, a.episodes, a.episodes_per_cell))
+    smoke = not gpu and not explicit and a.grid == "libero-plus"
+    if a.suites and a.suite:
+        raise ValueError("give --suites or --suite, not both")
+    suites = grid.parse_suites(a.suites or a.suite or ("libero_spatial" if smoke else ",".join(EVAL_SUITES)))
+    legacy = (a.suite is not None or a.episodes is not None or a.tasks is not None) and a.axes is None
+    if a.axes is not None:
+        names = [t.strip() for t in a.axes.split(",") if t.strip()]
+        if not names:
+            raise ValueError("--axes is empty")
+        others = [n for n in names if n != grid.NONE_AXIS]
+        axes = ([grid.NONE_AXIS] if grid.NONE_AXIS in names else []) + (pcells.parse_axes(others) if others else [])
+    elif a.grid == "libero" or legacy or smoke:
+        axes = [grid.NONE_AXIS]
+    else:
+        axes = list(grid.PLUS_AXES)
+    levels = pcells.parse_levels(a.levels)
+    if any(ax != grid.NONE_AXIS for ax in axes) and 0 in levels:
+        levels = [lv for lv in levels if lv != 0]   # level 0 of every axis is the unperturbed cell: use 'none'
+        if not levels:
+            raise ValueError("level 0 is the unperturbed cell: pass --axes none instead")
+    tasks = None
+    if a.tasks is not None or smoke:
+        tasks = parse_tasks(a.tasks or "0,1", get_suite(suites[0]))
+        for s in suites[1:]:
+            parse_tasks(a.tasks or "0,1", get_suite(s))
+    n_tasks = len(tasks) if tasks is not None else 10
+    if a.episodes is not None and a.episodes_per_cell is not None:
+        raise ValueError("give --episodes (per task) or --episodes-per-cell, not both")
+    if a.episodes is not None:
+        if a.episodes < 1:
+            raise ValueError("--episodes must be >= 1")
+        per_cell = a.episodes * n_tasks
+    elif a.episodes_per_cell is not None:
+        per_cell = a.episodes_per_cell
+    elif smoke:
+        per_cell = n_tasks
+    else:
+        per_cell = grid.LIBERO_EPISODES_PER_TASK * n_tasks if axes == [grid.NONE_AXIS] else grid.PLUS_EPISODES_PER_CELL
+    if per_cell < 1:
+        raise ValueError(f"--episodes-per-cell must be >= 1, got {per_cell}")
+    modes = {}
+    for part in filter(None, (x.strip() for x in a.modes.split(","))):
+        k, sep, v = part.partition("=")
+        if not sep:
+            raise ValueError(f"bad --modes entry {part!r}: use AXIS=MODE, e.g. init=reference")
+        modes[k] = v
+    if modes:
+        pcells.env_requirements([x for x in axes if x != grid.NONE_AXIS], modes)   # validates names and modes
+    max_steps = a.max_steps if a.max_steps is not None else (16 if smoke else None)
+    if max_steps is not None and max_steps < 1:
+        raise ValueError("--max-steps must be >= 1")
+    cells = grid.make_cells(suites, axes, levels, per_cell, tasks)
+    max_worlds = a.max_worlds or a.worlds or (4096 if gpu else 2)
+    return {"cells": cells, "suites": suites, "axes": axes, "levels": levels, "episodes_per_cell": per_cell,
+            "tasks": tasks, "max_steps": max_steps, "max_worlds": max_worlds, "modes": modes, "smoke": smoke}
+
+
+def policy_factory(name: str, obs_format: str | None, replan: int | None, seed: int):
+    """(factory LiberoEnv -> PolicySpec, the obs format used or None, label). Models are loaded once."""
+    from mjx_tasks import obs_format as fmt_lib, rollout
+
+    if name in BASIC_POLICIES:
+        if obs_format is not None:
+            raise ValueError(f"--obs-format applies to image policies, not {name!r}")
+
+        def basic(env):
+            if name == "expert":
+                from mjx_tasks import expert
+
+                spec = expert.expert_policy(env)
+            else:
+                spec = {"zero": rollout.zero_policy, "random": rollout.random_policy}[name]()
+            return spec if replan is None else _with_replan(spec, replan)
+        return basic, None
+    kind, sep, rest = name.partition(":")
+    if not sep or not rest:
+        raise ValueError(f"unknown --policy {name!r}; use one of {', '.join(BASIC_POLICIES)}, ckpt:PATH, "
+                         "SUBSTRATE:SCALE (e.g. effvla:sim) or package.module:callable")
+    from effvla_jax.policy import SUBSTRATES
+
+    if kind == "ckpt" or kind in SUBSTRATES:
+        from effvla_jax import sim_policy
+
+        if kind == "ckpt":
+            from effvla_jax import checkpoint
+
+            if not Path(rest).exists():
+                raise ValueError(f"checkpoint {rest!r} does not exist")
+            params, cfg, _ = checkpoint.load(rest)
+        else:
+            params, cfg = sim_policy.random_init(kind, rest, seed)
+        fmt = fmt_lib.parse(obs_format or "effvla", size=None if obs_format else cfg.vision.image_size)
+        spec = sim_policy.sim_policy(params, cfg, fmt, name=name, replan=replan)
+        return (lambda env: spec), fmt
+    from mjx_tasks import external_policy
+
+    fmt = fmt_lib.parse(obs_format or "libero")
+    obj = external_policy.load(name)
+    spec = external_policy.external_policy(obj, fmt, name=name, replan=replan)
+    return (lambda env: spec), fmt
+
+
+def _with_replan(spec, replan: int):
+    import dataclasses
+
+    return dataclasses.replace(spec, replan=replan)
+
+
+def _label(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", text).strip("_")
+
+
+def main(argv: list[str] | None = None) -> dict:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] == "latency":
+        from effvla_jax import latency
+
+        return latency.main(argv[1:])
+    if argv and argv[0] == "fidelity":
+        from mjx_tasks import fidelity
+
+        return fidelity.main(argv[1:])
+    a = parse_args(argv)
+    t_start = time.perf_counter()
+    gpu = _on_gpu()
+    try:
+        g = resolve_grid(a, gpu)
+        factory, fmt = policy_factory(a.policy, a.obs_format, a.replan, a.seed)
+    except (ValueError, KeyError, FileNotFoundError) as e:
+        raise SystemExit(f"eval.py: {e}") from None
+    if g["smoke"]:
+        print("[eval] no GPU: running a smoke-sized batch (libero_spatial tasks 0,1 x 1 episode, 16 steps, 2 worlds); "
+              "pass --suites/--axes/--tasks/--episodes/--max-steps to change it", file=sys.stderr)
+    for flag, v in (("--video", a.video), ("--render-size", a.render_size or 8)):
+        if v < 0 or (flag == "--render-size" and v < 8):
+            raise SystemExit(f"eval.py: bad {flag} {v}")
+    if a.rerun is not None and not a.rerun.endswith(".rrd"):
+        raise SystemExit(f"eval.py: --rerun wants a PATH.rrd, got {a.rerun!r}")
+    from mjx_tasks import engine, grid, tables
+
+    grid_label = "smoke" if g["smoke"] else ("libero" if g["axes"] == [grid.NONE_AXIS] else "grid")
+    name = a.name or _label(f"{grid_label}-{a.policy}-s{a.seed}")
+    store = grid.ResultStore(Path(a.runs_dir) / name)
+    result_config = {"cells": [grid.cell_dict(c) for c in g["cells"]], "policy": a.policy, "seed": a.seed,
+                     "max_steps": g["max_steps"], "modes": g["modes"], "replan": a.replan,
+                     "obs_format": fmt.name if fmt else None, "render_size": a.render_size or (fmt.size if fmt else 128),
+                     "max_worlds": g["max_worlds"], "devices": a.devices}
+    config = {"result_config": result_config, "command": "python eval.py " + " ".join(argv),
+              "git_commit": _git_commit(), "device": _device_name(), "date": datetime.date.today().isoformat()}
+    store.open(config)
+    rr = None
+    if a.rerun:
+        from mjx_tasks import rerun_log
+
+        rr = rerun_log.open_recording(Path(a.rerun))
+    cfg = engine.EngineConfig(cells=g["cells"], seed=a.seed, max_steps=g["max_steps"], max_worlds=g["max_worlds"],
+                              devices=a.devices, render_size=result_config["render_size"], modes=g["modes"],
+                              record=max(a.video, 1 if a.rerun else 0),
+                              video_dir=store.root / "videos" if a.video else None, rerun=rr,
+                              show_progress=not a.quiet)
+    extra = {"policy": a.policy, "seed": a.seed, "config_hash": grid.config_hash(result_config),
+             "device": config["device"], "git_commit": config["git_commit"], "date": config["date"]}
+    out = engine.run(cfg, factory, store, extra)
+    if rr is not None:
+        rr.flush()
+    records, stats = out["records"], out["stats"]
+    paths = tables.write(records, store.root, grid.PLUS_AXES)
+    ts = tables.per_suite(records, grid.PLUS_AXES)
+    pooled = ts.cells[(tables.TOTAL, tables.TOTAL)]
+    print(tables.markdown(ts))
+    if len({r["level"] for r in records}) > 1 or any(r["axis"] != grid.NONE_AXIS for r in records):
+        print(tables.markdown(tables.per_axis(records, grid.PLUS_AXES)))
+    print(per_task_table(records))
+    wall = time.perf_counter() - t_start
+    summary = {"run_dir": str(store.root), "policy": a.policy, "seed": a.seed, "episodes": pooled.episodes,
+               "successes": pooled.successes, "success_rate": pooled.rate, "se": pooled.se,
+               "cells": len(records), **{k: v for k, v in stats.items()},
+               "env_steps_per_s": stats["env_steps"] / stats["rollout_s"] if stats["rollout_s"] else None,
+               "total_wall_s": wall, "gpu_mem_gb": _gpu_mem_gb(), "tables": {k: str(v) for k, v in paths.items()},
+               **{k: config[k] for k in ("command", "git_commit", "device", "date")}}
+    _write_json(store.root / "summary.json", summary)
+    if a.out:
+        _write_json(Path(a.out), summary)
+    print(f"{pooled.successes}/{pooled.episodes} = {100 * pooled.rate:.1f} ± {100 * pooled.se:.1f} %  "
+          f"({stats['rollout_s']:.1f} s rollouts + {stats['compile_s']:.1f} s compile, "
+          f"{summary['env_steps_per_s'] or 0:.0f} env steps/s); results in {store.root}")
+    if a.record:
+        append_records(Path(a.record), records, summary, g["max_steps"])
+    if a.bench_record:
+        append_bench(Path(a.bench_record), summary, g)
+    return summary
+
+
+def per_task_table(records: list[dict]) -> str:
+    """Per-task success of the unperturbed cells (plain LIBERO), if any."""
+    plain = [r for r in records if r["axis"] == "none"]
+    if not plain:
+        return ""
+    lines = [f"{'suite':<16} {'task':>4}  success", "-" * 34]
+    for r in plain:
+        for t, (n, s) in sorted(r["per_task"].items(), key=lambda x: int(x[0])):
+            lines.append(f"{r['suite']:<16} {t:>4}  {s:>3}/{n:<3} {100 * s / max(1, n):5.1f}%")
     return "\n".join(lines)
+
+
+def _write_json(path: Path, obj: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)
+
+
+def _gpu_mem_gb() -> float | None:
+    """Peak bytes the XLA allocator held on any local device (None where the backend does not say)."""
+    import jax
+
+    peaks = [(d.memory_stats() or {}).get("peak_bytes_in_use") for d in jax.local_devices()]
+    peaks = [p for p in peaks if p is not None]
+    return max(peaks) / 1e9 if peaks else None
+
+
+def append_records(path: Path, records: list[dict], summary: dict, max_steps: int | None) -> None:
+    """Benchmark records (bench/results/<name>.jsonl): one per task of each unperturbed cell, appended."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("a") as f:
+        for r in records:
+            if r["axis"] != "none":
+                continue
+            instr = {e["task"]: e["instruction"] for e in r["episode_results"]}
+            for t, (n, s) in r["per_task"].items():
+                rec = {"suite": r["suite"], "task": int(t), "episodes": n, "success_rate": s / max(1, n),
+                       "instruction": instr.get(int(t), ""), "suite_success_rate": r["success_rate"],
+                       "suite_wall_s": r["wall_s"], "policy": summary["policy"], "seed": summary["seed"],
+                       "max_steps": max_steps, **{k: summary[k] for k in ("device", "git_commit", "date", "command")}}
+                f.write(json.dumps(rec) + "\n")
+
+
+def append_bench(path: Path, summary: dict, g: dict) -> None:
+    """One record per eval run (bench/results/eval_grid.jsonl)."""
+    keys = ("policy", "episodes", "success_rate", "cells", "env_steps", "env_steps_per_s", "gpu_mem_gb",
+            "compile_s", "rollout_s", "cells_skipped", "device", "git_commit", "date", "command")
+    rec = {**{k: summary[k] for k in keys}, "wall_s": summary["total_wall_s"], "suites": g["suites"],
+           "axes": g["axes"], "levels": g["levels"], "episodes_per_cell": g["episodes_per_cell"],
+           "max_worlds": g["max_worlds"]}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("a") as f:
+        f.write(json.dumps(rec) + "\n")
 
 
 if __name__ == "__main__":

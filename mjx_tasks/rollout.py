@@ -10,9 +10,14 @@ With `privileged=True`, `obs["privileged"]` holds simulator state that a deploye
 scripted expert (mjx_tasks.expert) reads it. Images are rendered once per query, and only when the
 policy reads them. One jitted call runs `queries` policy queries (each followed by `chunk` env steps),
 so closed-loop policies with chunk 1 do not pay a host round-trip per step.
+
+`batch_program` is the evaluation engine's form: reset and the whole episode (until every world is done
+or the step cap) in one program, optionally recording a few worlds' per-step trace for video / rerun;
+`over_devices` splits its worlds across local devices.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -38,6 +43,21 @@ class PolicySpec:
     name: str = "policy"
     init: Callable[[dict], Any] | None = None   # stateful policies: obs -> initial policy state
     privileged: bool = False                   # obs["privileged"] = privileged_obs(state)
+    # Execute the first `replan` actions of every chunk, then query again (None = the whole chunk).
+    replan: int | None = None
+    # Instructions (one per world, host side) -> per-world arrays merged into every obs (e.g. tokens).
+    encode: Callable[[list[str]], dict[str, np.ndarray]] | None = None
+    host_callback: bool = False                # calls host code (numpy policies): one device only
+
+    def __post_init__(self) -> None:
+        if self.chunk < 1:
+            raise ValueError(f"policy {self.name!r}: chunk must be >= 1, got {self.chunk}")
+        if self.replan is not None and not 1 <= self.replan <= self.chunk:
+            raise ValueError(f"policy {self.name!r}: replan must be in 1..chunk={self.chunk}, got {self.replan}")
+
+    @property
+    def steps_per_query(self) -> int:
+        return self.chunk if self.replan is None else self.replan
 
 
 def privileged_obs(state: State) -> dict[str, jax.Array]:
@@ -51,11 +71,13 @@ def privileged_obs(state: State) -> dict[str, jax.Array]:
             "qpos": d.qpos, "qvel": d.qvel, "atoms": state.metrics["atoms"], "task": state.task}
 
 
-def policy_obs(benv: BatchedEnv, policy: PolicySpec, state: State) -> tuple[State, dict]:
-    """(state with fresh images if the policy reads them, the observation dict the policy gets)."""
+def policy_obs(benv: BatchedEnv, policy: PolicySpec, state: State,
+               extra: dict | None = None) -> tuple[State, dict]:
+    """(state with fresh images if the policy reads them, the observation dict the policy gets).
+    `extra`: per-world arrays constant over the episode (instruction tokens), merged into obs."""
     if policy.needs_images:
         state = benv.with_images(state)
-    obs = dict(state.obs)
+    obs = {**state.obs, **(extra or {})}
     if policy.privileged:
         obs["privileged"] = privileged_obs(state)
     return state, obs
@@ -98,7 +120,7 @@ def chunk_runner(benv: BatchedEnv, policy: PolicySpec, queries: int = 1) -> Call
         def body(s, a):
             return benv.step(s, a, render=False), None
 
-        state, _ = jax.lax.scan(body, state, jnp.swapaxes(actions, 0, 1))
+        state, _ = jax.lax.scan(body, state, jnp.swapaxes(actions[:, :policy.steps_per_query], 0, 1))
         return (state, pstate), None
 
     def run(state: State, pstate: Any, key: jax.Array) -> tuple[State, Any]:
@@ -126,8 +148,8 @@ def run_episodes(benv: BatchedEnv, policy: PolicySpec, jobs: list[tuple[int, int
     when every world is done or after the horizon (or `max_steps`)."""
     n = benv.num_worlds
     horizon = benv.env.horizon if max_steps is None else min(max_steps, benv.env.horizon)
-    queries = queries_per_call(policy.chunk, horizon)
-    per_call = policy.chunk * queries
+    queries = queries_per_call(policy.steps_per_query, horizon)
+    per_call = policy.steps_per_query * queries
     chunks = math.ceil(horizon / per_call)
     reset = jax.jit(lambda k, t, i: benv.reset(k, t, i, render=False))
     init = None if policy.init is None else jax.jit(lambda s: policy.init(policy_obs(benv, policy, s)[1]))
@@ -174,3 +196,104 @@ def run_episodes(benv: BatchedEnv, policy: PolicySpec, jobs: list[tuple[int, int
     wall = time.perf_counter() - t0
     return records, {"wall_s": wall, "env_steps": steps, "env_steps_per_s": steps / wall,
                      "first_chunk_s": t_first}
+
+
+# -- the evaluation engine: one jitted program per batch ----------------------------------------------
+
+TRACE_KEYS = ("action", "eef_pos", "xpos", "xquat", "success", "done")
+
+
+def batch_program(benv: BatchedEnv, policy: PolicySpec, max_steps: int,
+                  record: tuple[int, ...] = ()) -> Callable[..., tuple[dict, dict | None]]:
+    """The whole episode batch as one pure function (jit it, or map it over devices with `over_devices`):
+
+        (params, key, tasks [N], init_index [N], perturbation {.. [N, ...]}, extra {.. [N, ...]})
+            -> (summary {success, t, error, overflow: [N]}, trace or None)
+
+    reset -> lax.scan over policy queries: render -> (noise) -> policy -> `steps_per_query` x (controller ->
+    physics -> predicates). Finished worlds are frozen by BatchedEnv (success latched); an episode also ends
+    at `max_steps`; once every world is done the remaining queries are skipped (lax.cond). `record`: world
+    positions whose per-step trace (camera images, action, eef position, body poses, success) is returned,
+    [steps, R, ...]; recording renders every step."""
+    n, steps = benv.num_worlds, policy.steps_per_query
+    n_queries = math.ceil(max_steps / steps)
+    rec = jnp.asarray(record, jnp.int32) if record else None
+    cams = benv.render_config_cameras() if record else ()
+    if record and not cams:
+        raise ValueError("recording episodes needs a BatchedEnv with a renderer")
+
+    def trace(s: State, a: jax.Array) -> dict:
+        out = {"action": a[rec], "eef_pos": s.obs["eef_pos"][rec], "xpos": s.data.xpos[rec],
+               "xquat": s.data.xquat[rec], "success": s.success[rec], "done": s.done[rec]}
+        return {**out, **{c: s.obs[c][rec] for c in cams}}
+
+    def run(params, key, tasks, init_index, perturbation, extra):
+        pol = dataclasses.replace(policy, params=params)
+        k_reset, k_run = jax.random.split(key)
+        state = benv.reset(k_reset, tasks, init_index, render=bool(record), perturbation=perturbation)
+        pstate = None if pol.init is None else pol.init(policy_obs(benv, pol, state, extra)[1])
+
+        def one(carry, k):
+            def active(c):
+                s, ps = c
+                s, obs = policy_obs(benv, pol, s, extra)
+                actions, ps = query(pol, obs, ps, k, n)
+
+                def body(s, a):
+                    s = dataclasses.replace(s, done=s.done | (s.t >= max_steps))  # the step cap ends episodes
+                    s = benv.step(s, a, render=bool(record))
+                    return s, (trace(s, a) if record else None)
+
+                s, tr = jax.lax.scan(body, s, jnp.swapaxes(actions[:, :steps], 0, 1))
+                return (s, ps), tr
+
+            def idle(c):
+                if not record:
+                    return c, None
+                tr = trace(c[0], jnp.zeros((n, ACTION_DIM)))
+                return c, jax.tree.map(lambda x: jnp.broadcast_to(x, (steps,) + x.shape), tr)
+
+            return jax.lax.cond(jnp.all(carry[0].done), idle, active, carry)
+
+        (state, _), tr = jax.lax.scan(one, (state, pstate), jax.random.split(k_run, n_queries))
+        if tr is not None:
+            tr = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:])[:max_steps], tr)
+        summary = {"success": state.success, "t": state.t, "error": state.error,
+                   "overflow": state.metrics["overflow"]}
+        return summary, tr
+
+    return run
+
+
+def over_devices(program: Callable, devices: list) -> Callable:
+    """Data parallel: `program` (from batch_program, built for N/D worlds) on each of D devices, worlds
+    split across them (jax.sharding mesh axis "worlds"); inputs and outputs keep a flat world axis
+    [N = D * N/D, ...]. Params and key are replicated (each device folds in its index). One device: jit."""
+    if len(devices) == 1:
+        return jax.jit(program)
+    from jax.sharding import Mesh, PartitionSpec as P
+
+    d = len(devices)
+    mesh = Mesh(np.asarray(devices), ("worlds",))
+
+    def per_device(params, key, tasks, init_index, perturbation, extra):
+        key = jax.random.fold_in(key, jax.lax.axis_index("worlds"))
+        return program(params, key, tasks, init_index, perturbation, extra)
+
+    # Each device's trace has its own leading step axis: out_specs split the recorded-world axis instead.
+    sharded = jax.shard_map(per_device, mesh=mesh, in_specs=(P(), P(), P("worlds"), P("worlds"), P("worlds"),
+                                                              P("worlds")),
+                            out_specs=(P("worlds"), P(None, "worlds")), check_vma=False)
+    return jax.jit(sharded)   # worlds must split evenly: N = D * (worlds per device)
+
+
+def check_batch(summary: dict, name: str) -> None:
+    """Host checks after a batch: lost contacts / constraints and non-finite actions raise, naming worlds."""
+    overflow = np.asarray(summary["overflow"])
+    if overflow.any():
+        bad = np.flatnonzero(overflow)
+        raise RuntimeError(f"MJX-warp buffer overflow (bits {sorted(set(overflow[bad].tolist()))}) in world(s) "
+                           f"{bad[:10].tolist()}: raise EnvConfig.contacts_per_world / constraints_per_world")
+    err = np.asarray(summary["error"])
+    if err.any():
+        raise ValueError(f"policy {name!r} sent non-finite actions to world(s) {np.flatnonzero(err)[:10].tolist()}")

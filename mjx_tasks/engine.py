@@ -1,0 +1,261 @@
+"""Runs an evaluation grid: one env per scene, cells of the scene batched together, one jitted program
+per batch (mjx_tasks.rollout.batch_program), results appended per finished cell, resumable.
+
+Perturbations of a batch: every axis of the grid gets a per-world tree for ALL worlds of the scene's
+batches (the identity where a world belongs to another axis or to the unperturbed cell), and the trees
+are merged world by world. So all batches of a scene share one perturbation structure (one compile), and
+cells of different axes share a batch. A cell's key is the seed folded with a hash of its id, and
+perturbations.cells folds in each world's (suite task, episode): a cell draws the same perturbations in
+any batch.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mjx_tasks import grid as grid_lib
+from mjx_tasks.progress import Progress
+from mjx_tasks.rollout import PolicySpec, batch_program, check_batch, over_devices
+
+PolicyFactory = Callable[[Any], PolicySpec]   # LiberoEnv -> PolicySpec (the expert's tables depend on the env)
+
+
+@dataclass
+class EngineConfig:
+    cells: list[grid_lib.Cell]
+    seed: int = 0
+    max_steps: int | None = None         # cap per episode (None: the suite's horizon)
+    max_worlds: int = 4096               # worlds per batch (all devices together)
+    devices: int | None = None           # local devices to split worlds over (None: all)
+    render_size: int = 128
+    cameras: tuple[str, ...] = ("agentview", "wrist")
+    modes: dict[str, str] = field(default_factory=dict)   # axis modes (init / layout variants)
+    record: int = 0                      # episodes per cell traced for video / rerun
+    video_dir: Path | None = None
+    rerun: Any = None                    # an open rerun recording stream, or None
+    show_progress: bool = True
+
+
+def cell_key(seed: int, cell: grid_lib.Cell) -> jax.Array:
+    return jax.random.fold_in(jax.random.PRNGKey(seed), zlib.crc32(cell.id.encode()) & 0x7FFFFFFF)
+
+
+def _scene_of(suite: str, task: int) -> str:
+    from mjx_tasks.env import _load_task
+
+    return _load_task(suite, task)["scene"]
+
+
+def _merge(acc: dict, tree: dict, mask: np.ndarray) -> dict:
+    """World-wise merge: where `mask`, take `tree`'s leaves; keys only one side has are kept whole (the
+    other side's worlds hold that side's identity there)."""
+    out = dict(acc)
+    for k, v in tree.items():
+        if k not in out:
+            out[k] = v
+        elif isinstance(v, dict):
+            out[k] = _merge(out[k], v, mask)
+        else:
+            m = jnp.asarray(mask).reshape((-1,) + (1,) * (jnp.ndim(v) - 1))
+            out[k] = jnp.where(m, v, out[k])
+    return out
+
+
+def batch_perturbation(batch: grid_lib.Batch, cells: list[grid_lib.Cell], axes: list[str], info: Any,
+                       seed: int, modes: dict[str, str]) -> tuple[dict, list[str]]:
+    """(perturbation pytree [N, ...] for BatchedEnv.reset, each world's instruction)."""
+    from perturbations import cells as pcells
+
+    n = batch.num_worlds
+    jobs = list(batch.jobs) + [batch.jobs[-1]] * (n - len(batch.jobs))
+    pos = np.asarray([batch.scene_tasks.index(j.task) for j in jobs])
+    eps = np.asarray([j.episode for j in jobs])
+    cell_of = np.asarray([j.cell for j in jobs])
+    merged: dict = {}
+    for axis in axes:
+        tree = pcells.cell(axis, jax.random.PRNGKey(0), 0, info, pos, eps, mode=modes.get(axis))  # identity
+        for ci in sorted({int(c) for c in cell_of}):
+            c = cells[ci]
+            if c.axis != axis or c.level == 0:
+                continue
+            sel = np.flatnonzero(cell_of == ci)
+            part = pcells.cell(axis, cell_key(seed, c), c.level, info, pos[sel], eps[sel], mode=modes.get(axis))
+            tree = jax.tree.map(lambda full, p: jnp.asarray(full).at[sel].set(p), tree, part)
+        mask = np.asarray([cells[int(c)].axis == axis for c in cell_of])
+        merged = _merge(merged, tree, mask) if merged else tree
+    instructions = pcells.instructions(merged, info, pos) if merged else [info.instructions[int(p)] for p in pos]
+    return merged, instructions
+
+
+def _recorded(batch: grid_lib.Batch, per_cell: int, first_batch_of: dict[int, int]) -> list[int]:
+    """World positions traced for video / rerun: the first `per_cell` episodes of each cell (in its first batch)."""
+    out, seen = [], {}
+    for w, j in enumerate(batch.jobs):
+        if first_batch_of[j.cell] == batch.index and seen.get(j.cell, 0) < per_cell:
+            seen[j.cell] = seen.get(j.cell, 0) + 1
+            out.append(w)
+    return out
+
+
+@dataclass
+class SceneRuntime:
+    env: Any
+    benv: Any
+    info: Any
+    policy: PolicySpec
+    programs: dict = field(default_factory=dict)   # record positions -> compiled program
+
+
+def build_scene(cfg: EngineConfig, suite: str, scene_tasks: tuple[int, ...], worlds_per_device: int,
+                axes: list[str], policy_factory: PolicyFactory) -> SceneRuntime:
+    from mjx_tasks import scene
+    from mjx_tasks.batched import BatchedEnv, RenderConfig
+    from mjx_tasks.env import EnvConfig, LiberoEnv
+    from perturbations import base, cells as pcells
+
+    req = pcells.env_requirements(axes, cfg.modes) if axes else {"edits": {}, "render": {}, "image_transform": None}
+    env = LiberoEnv(EnvConfig(suite=suite, tasks=scene_tasks, edits=scene.SceneEdits(**req["edits"])),
+                    num_worlds=worlds_per_device)
+    policy = policy_factory(env)
+    render = None
+    if policy.needs_images or cfg.record:
+        render = RenderConfig(cameras=cfg.cameras, resolution=cfg.render_size, **req["render"])
+    benv = BatchedEnv(env, render, image_transform=req["image_transform"])
+    return SceneRuntime(env, benv, base.scene_info(env), policy)
+
+
+def _device_list(cfg: EngineConfig, policy: PolicySpec) -> list:
+    devs = jax.local_devices()
+    if cfg.devices is not None:
+        if not 1 <= cfg.devices <= len(devs):
+            raise SystemExit(f"--devices {cfg.devices}: this machine has {len(devs)} local device(s)")
+        devs = devs[:cfg.devices]
+    if policy.host_callback and len(devs) > 1:
+        devs = devs[:1]   # a host callback runs on one device
+    return devs
+
+
+def run(cfg: EngineConfig, policy_factory: PolicyFactory, store: grid_lib.ResultStore,
+        record_extra: dict) -> dict:
+    """Run every unfinished cell; returns {"records": all finished cell records (in grid order), stats}."""
+    cells = cfg.cells
+    axes = [a for a in dict.fromkeys(c.axis for c in cells) if a != grid_lib.NONE_AXIS]
+    n_dev = len(jax.local_devices()) if cfg.devices is None else cfg.devices
+    # Batches hold a multiple of the device count (each device gets the same number of worlds).
+    step = max(1, n_dev)
+    max_worlds = max(step, cfg.max_worlds // step * step)
+    batches = grid_lib.plan(cells, _scene_of, max_worlds)
+    first_batch_of: dict[int, int] = {}
+    for b in batches:
+        for j in b.jobs:
+            first_batch_of.setdefault(j.cell, b.index)
+    done = store.finished()
+    todo = [b for b in batches if any(cells[c].id not in done for c in b.cells)]
+    pending: dict[int, list[dict]] = {}
+    timing: dict[int, dict] = {}
+    runtimes: dict[tuple[str, tuple[int, ...]], SceneRuntime] = {}
+    t_start = time.perf_counter()
+    stats = {"batches_run": len(todo), "batches_total": len(batches), "cells_skipped": len(done),
+             "compile_s": 0.0, "rollout_s": 0.0, "env_steps": 0, "sim_steps": 0}
+    bar = Progress(len(todo), desc="eval batches", unit="batch") if cfg.show_progress and todo else None
+    for b in todo:
+        key = (b.suite, b.scene_tasks)
+        rt = runtimes.get(key)
+        if rt is None:
+            runtimes.clear()   # one scene's env at a time (GPU memory)
+            d = len(jax.local_devices()[:n_dev])
+            rt = runtimes[key] = build_scene(cfg, b.suite, b.scene_tasks, -(-b.num_worlds // d), axes, policy_factory)
+        devs = _device_list(cfg, rt.policy)
+        n_local = rt.env.num_worlds
+        n = n_local * len(devs)
+        if n < b.num_worlds:
+            raise RuntimeError(f"batch of {b.num_worlds} worlds does not fit {len(devs)} x {n_local} worlds")
+        b = dataclasses.replace(b, num_worlds=n)
+        horizon = rt.env.horizon if cfg.max_steps is None else min(cfg.max_steps, rt.env.horizon)
+        rec = _recorded(b, cfg.record, first_batch_of) if cfg.record else []
+        local = tuple(sorted({w % n_local for w in rec}))
+        pert, instructions = batch_perturbation(b, cells, axes, rt.info, cfg.seed, cfg.modes)
+        jobs = list(b.jobs) + [b.jobs[-1]] * (n - len(b.jobs))
+        tasks = jnp.asarray([b.scene_tasks.index(j.task) for j in jobs], jnp.int32)
+        inits = jnp.asarray([j.episode % rt.env.num_init_states for j in jobs], jnp.int32)
+        extra = {k: jnp.asarray(v) for k, v in (rt.policy.encode(instructions) if rt.policy.encode else {}).items()}
+        args = (rt.policy.params, jax.random.fold_in(jax.random.PRNGKey(cfg.seed), b.index), tasks, inits, pert, extra)
+        prog_key = (local, horizon)
+        t0 = time.perf_counter()
+        if prog_key not in rt.programs:
+            fn = over_devices(batch_program(rt.benv, rt.policy, horizon, local), devs)
+            rt.programs[prog_key] = fn.lower(*args).compile() if hasattr(fn, "lower") else fn
+        t1 = time.perf_counter()
+        summary, trace = rt.programs[prog_key](*args)
+        summary = jax.tree.map(np.asarray, summary)
+        t2 = time.perf_counter()
+        check_batch(summary, rt.policy.name)
+        wall = t2 - t1
+        stats["compile_s"] += t1 - t0
+        stats["rollout_s"] += wall
+        steps = summary["t"][:len(b.jobs)]
+        stats["env_steps"] += int(steps.sum())
+        stats["sim_steps"] += int(n * summary["t"].max())
+        for w, j in enumerate(b.jobs):
+            pending.setdefault(j.cell, []).append(
+                {"task": j.task, "episode": j.episode, "init_index": int(inits[w]),
+                 "success": bool(summary["success"][w]), "steps": int(steps[w]), "instruction": instructions[w]})
+            tm = timing.setdefault(j.cell, {"wall_s": 0.0, "env_steps": 0, "batches": [], "compile_s": 0.0})
+            tm["wall_s"] += wall / len(b.jobs)
+            tm["env_steps"] += int(steps[w])
+            if b.index not in tm["batches"]:
+                tm["batches"].append(b.index)
+                tm["compile_s"] += t1 - t0
+        if trace is not None and rec:
+            _write_recordings(cfg, rt, b, cells, rec, local, n_local, jax.tree.map(np.asarray, trace), instructions)
+        for ci in b.cells:
+            c = cells[ci]
+            if c.id in done or len(pending.get(ci, [])) < c.episodes:
+                continue
+            tm = timing[ci]
+            rec_ = grid_lib.cell_record(c, pending.pop(ci), tm["wall_s"], tm["env_steps"],
+                                        {**record_extra, "batches": tm["batches"], "compile_s": tm["compile_s"],
+                                         "batch_worlds": n, "devices": len(devs), "max_steps": horizon})
+            store.append(rec_)
+            done[c.id] = rec_
+        if bar:
+            bar.update(1, postfix=f"batch {b.index} ({b.suite}, {len(b.cells)} cells, {n} worlds) "
+                                  f"{wall:.1f}s + compile {t1 - t0:.1f}s")
+    if bar:
+        bar.close()
+    stats["wall_s"] = time.perf_counter() - t_start
+    records = [done[c.id] for c in cells if c.id in done]
+    return {"records": records, "stats": stats}
+
+
+def _write_recordings(cfg: EngineConfig, rt: SceneRuntime, b: grid_lib.Batch, cells: list, rec: list[int],
+                      local: tuple[int, ...], n_local: int, trace: dict, instructions: list[str]) -> None:
+    """Trace columns are (device, local position) pairs: device-major over `local`."""
+    import mujoco
+
+    from mjx_tasks import rerun_log, video
+
+    m = rt.env.mj_model
+    names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, i) or f"body{i}" for i in range(m.nbody)]
+    free = sorted({int(m.jnt_bodyid[j]) for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE})
+    cams = rt.benv.render_config_cameras()
+    for w in rec:
+        col = (w // n_local) * len(local) + local.index(w % n_local)
+        one = {k: v[:, col] for k, v in trace.items()}
+        j = b.jobs[w]
+        c = cells[j.cell]
+        label = f"{c.suite}-{c.axis}-L{c.level}-task{j.task}-ep{j.episode}"
+        if cfg.video_dir is not None:
+            video.write_episode(cfg.video_dir / f"{label}.mp4", {k: one[k] for k in cams}, one["success"],
+                                one["done"], instructions[w], title=f"{c.axis} L{c.level}")
+        if cfg.rerun is not None:
+            rerun_log.log_episode(cfg.rerun, f"{c.id}/task{j.task}_ep{j.episode}", one, cams, instructions[w],
+                                  names, free)
