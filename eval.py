@@ -220,7 +220,8 @@ def _label(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", text).strip("_")
 
 
-def main(argv: list[str] | None = None) -> dict:
+def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
+    """`runtimes`: cache of scene envs / compiled programs reused across calls in one process (tests)."""
     argv = sys.argv[1:] if argv is None else argv
     if argv and argv[0] == "latency":
         from effvla_jax import latency
@@ -270,7 +271,7 @@ def main(argv: list[str] | None = None) -> dict:
                               show_progress=not a.quiet)
     extra = {"policy": a.policy, "seed": a.seed, "config_hash": grid.config_hash(result_config),
              "device": config["device"], "git_commit": config["git_commit"], "date": config["date"]}
-    out = engine.run(cfg, factory, store, extra)
+    out = engine.run(cfg, factory, store, extra, runtimes)
     if rr is not None:
         rr.flush()
     records, stats = out["records"], out["stats"]

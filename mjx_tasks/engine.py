@@ -144,8 +144,9 @@ def _device_list(cfg: EngineConfig, policy: PolicySpec) -> list:
 
 
 def run(cfg: EngineConfig, policy_factory: PolicyFactory, store: grid_lib.ResultStore,
-        record_extra: dict) -> dict:
-    """Run every unfinished cell; returns {"records": all finished cell records (in grid order), stats}."""
+        record_extra: dict, runtimes: dict | None = None) -> dict:
+    """Run every unfinished cell; returns {"records": all finished cell records (in grid order), stats}.
+    `runtimes`: a cache of scene envs and compiled programs to reuse across calls (same policy and config)."""
     cells = cfg.cells
     axes = [a for a in dict.fromkeys(c.axis for c in cells) if a != grid_lib.NONE_AXIS]
     n_dev = len(jax.local_devices()) if cfg.devices is None else cfg.devices
@@ -161,7 +162,7 @@ def run(cfg: EngineConfig, policy_factory: PolicyFactory, store: grid_lib.Result
     todo = [b for b in batches if any(cells[c].id not in done for c in b.cells)]
     pending: dict[int, list[dict]] = {}
     timing: dict[int, dict] = {}
-    runtimes: dict[tuple[str, tuple[int, ...]], SceneRuntime] = {}
+    runtimes = {} if runtimes is None else runtimes
     t_start = time.perf_counter()
     stats = {"batches_run": len(todo), "batches_total": len(batches), "cells_skipped": len(done),
              "compile_s": 0.0, "rollout_s": 0.0, "env_steps": 0, "sim_steps": 0}
@@ -170,7 +171,8 @@ def run(cfg: EngineConfig, policy_factory: PolicyFactory, store: grid_lib.Result
         key = (b.suite, b.scene_tasks)
         rt = runtimes.get(key)
         if rt is None:
-            runtimes.clear()   # one scene's env at a time (GPU memory)
+            if cfg.max_worlds > 64:
+                runtimes.clear()   # big batches: one scene's env at a time (GPU memory)
             d = len(jax.local_devices()[:n_dev])
             rt = runtimes[key] = build_scene(cfg, b.suite, b.scene_tasks, -(-b.num_worlds // d), axes, policy_factory)
         devs = _device_list(cfg, rt.policy)
@@ -207,7 +209,8 @@ def run(cfg: EngineConfig, policy_factory: PolicyFactory, store: grid_lib.Result
         for w, j in enumerate(b.jobs):
             pending.setdefault(j.cell, []).append(
                 {"task": j.task, "episode": j.episode, "init_index": int(inits[w]),
-                 "success": bool(summary["success"][w]), "steps": int(steps[w]), "instruction": instructions[w]})
+                 "success": bool(summary["success"][w]), "steps": int(steps[w]), "instruction": instructions[w],
+                 "final_eef_pos": [round(float(x), 5) for x in summary["eef_pos"][w]]})
             tm = timing.setdefault(j.cell, {"wall_s": 0.0, "env_steps": 0, "batches": [], "compile_s": 0.0})
             tm["wall_s"] += wall / len(b.jobs)
             tm["env_steps"] += int(steps[w])

@@ -208,7 +208,7 @@ def batch_program(benv: BatchedEnv, policy: PolicySpec, max_steps: int,
     """The whole episode batch as one pure function (jit it, or map it over devices with `over_devices`):
 
         (params, key, tasks [N], init_index [N], perturbation {.. [N, ...]}, extra {.. [N, ...]})
-            -> (summary {success, t, error, overflow: [N]}, trace or None)
+            -> (summary {success, t, error, overflow, eef_pos: [N, ...]}, trace or None)
 
     reset -> lax.scan over policy queries: render -> (noise) -> policy -> `steps_per_query` x (controller ->
     physics -> predicates). Finished worlds are frozen by BatchedEnv (success latched); an episode also ends
@@ -259,7 +259,7 @@ def batch_program(benv: BatchedEnv, policy: PolicySpec, max_steps: int,
         if tr is not None:
             tr = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:])[:max_steps], tr)
         summary = {"success": state.success, "t": state.t, "error": state.error,
-                   "overflow": state.metrics["overflow"]}
+                   "overflow": state.metrics["overflow"], "eef_pos": state.obs["eef_pos"]}
         return summary, tr
 
     return run
@@ -273,7 +273,6 @@ def over_devices(program: Callable, devices: list) -> Callable:
         return jax.jit(program)
     from jax.sharding import Mesh, PartitionSpec as P
 
-    d = len(devices)
     mesh = Mesh(np.asarray(devices), ("worlds",))
 
     def per_device(params, key, tasks, init_index, perturbation, extra):
