@@ -1,0 +1,185 @@
+"""train.py at tiny scale: stage-A masks, resume == uninterrupted, checkpoints, bad data, augmentation."""
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+# Identical train-step programs recur across runs (resume test): reuse their compilation.
+jax.config.update("jax_compilation_cache_dir", str(Path.home() / ".cache" / "effvla_jax_tests"))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import train  # noqa: E402
+from effvla_jax import checkpoint, optim, policy, scales  # noqa: E402
+from effvla_jax import train_data as TD  # noqa: E402
+from effvla_jax import train_step as TS  # noqa: E402
+from effvla_jax.weights import CheckpointError  # noqa: E402
+from mjx_tasks import demos  # noqa: E402
+from test_demos import _write  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def demo_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("demos")
+    _write(root, R=40, K=2, n=6)              # 40 px frames: the tiny model (32 px) resizes them
+    return root / "d"
+
+
+def _leaves_equal(a, b) -> bool:
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    return len(la) == len(lb) and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
+
+
+def _tiny_batch(cfg, B=4, R=40):
+    rng = np.random.default_rng(0)
+    b = {k: np.asarray(v) for k, v in policy.fake_obs(cfg, B).items()}
+    b["images"] = rng.integers(0, 256, (B, cfg.num_images, R, R, 3), np.uint8)
+    b["actions"] = rng.uniform(-1, 1, (B, cfg.chunk, cfg.action_dim)).astype(np.float32)
+    return b
+
+
+def test_stage_a_leaves_v_and_l_bit_identical():
+    cfg = scales.make_config("effvla", "tiny")
+    p0 = policy.create(jax.random.PRNGKey(0), cfg)
+    mask = TS.stage_mask("A")
+    st = optim.init(p0, mask)
+    fn = TS.make_train_step(cfg, optim.AdamWConfig(lr=1e-2, total_steps=4), mask, donate=False)
+    p, s = p0, st
+    for i in range(3):
+        p, s, m = fn(p, s, _tiny_batch(cfg), jnp.int32(i))
+    assert _leaves_equal(p0["vision"], p["vision"]) and _leaves_equal(p0["language"], p["language"])
+    assert not _leaves_equal(p0["head"], p["head"]) and not _leaves_equal(p0["projector"], p["projector"])
+    assert int(s.step) == 3 and float(m["grad_norm"]) > 0
+    with pytest.raises(ValueError, match="stage"):
+        TS.stage_mask("C")
+
+
+def test_accumulation_matches_one_big_batch():
+    """accum=2 over a batch == accum=1 on the same batch (mean of micro-batch grads), no augmentation."""
+    cfg = scales.make_config("oft_tf", "tiny")
+    p0 = policy.create(jax.random.PRNGKey(1), cfg)
+    mask = TS.stage_mask("B")
+    oc = optim.AdamWConfig(lr=1e-3, total_steps=2)
+    aug = TS.AugmentConfig(enabled=False)
+    b = _tiny_batch(cfg, R=32)
+    outs = []
+    for acc in (1, 2):
+        fn = TS.make_train_step(cfg, oc, mask, accum=acc, aug=aug, donate=False)
+        outs.append(fn(p0, optim.init(p0, mask), b, jnp.int32(0)))
+    for x, y in zip(jax.tree.leaves(outs[0][0]), jax.tree.leaves(outs[1][0])):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=0, atol=2e-5)  # Adam step ~ lr = 1e-3
+    np.testing.assert_allclose(float(outs[0][2]["grad_norm"]), float(outs[1][2]["grad_norm"]), rtol=1e-4)
+
+
+def test_augment_shapes_and_determinism():
+    imgs = jnp.asarray(np.random.default_rng(0).integers(0, 256, (2, 2, 40, 40, 3), np.uint8))
+    cfg = TS.AugmentConfig()
+    a1 = TS.augment(imgs, jax.random.PRNGKey(0), cfg, 32)
+    a2 = TS.augment(imgs, jax.random.PRNGKey(0), cfg, 32)
+    a3 = TS.augment(imgs, jax.random.PRNGKey(1), cfg, 32)
+    assert a1.shape == (2, 2, 32, 32, 3) and a1.dtype == jnp.uint8
+    assert np.array_equal(a1, a2) and not np.array_equal(a1, a3)
+    plain = TS.augment(imgs, jax.random.PRNGKey(0), TS.AugmentConfig(enabled=False), 32)
+    # Without augmentation it is a plain resize: a constant image stays constant.
+    const = jnp.full((1, 1, 40, 40, 3), 77, jnp.uint8)
+    assert np.all(np.asarray(TS.augment(const, jax.random.PRNGKey(0), TS.AugmentConfig(enabled=False), 32)) == 77)
+    assert plain.shape == (2, 2, 32, 32, 3)
+    # Colour jitter keeps a grey image grey-ish and moves its level by at most ~20-25 %.
+    aj = np.asarray(TS.augment(const, jax.random.PRNGKey(3), cfg, 32)).astype(float)
+    assert abs(aj.mean() - 77) < 0.3 * 77 and aj.std() < 8
+
+
+def test_batch_order_is_a_permutation_per_epoch():
+    n, B = 10, 4
+    seen = np.concatenate([TD.batch_frames(n, B, s, seed=3) for s in range(5)])   # 20 = 2 epochs
+    assert sorted(seen[:10].tolist()) == list(range(10)) and sorted(seen[10:].tolist()) == list(range(10))
+    assert np.array_equal(TD.batch_frames(n, B, 2, 3), TD.batch_frames(n, B, 2, 3))
+
+
+def test_action_norm_roundtrip():
+    a = np.random.default_rng(0).normal(0, 0.3, (1000, 7)).astype(np.float32)
+    a[:, 6] = np.sign(a[:, 6])
+    norm = TD.ActionNorm.fit(a)
+    x = norm.normalize(a)
+    assert x.min() >= -1 and x.max() <= 1 and np.array_equal(x[:, 6], a[:, 6])
+    inside = np.all((a >= np.array(norm.low)) & (a <= np.array(norm.high)), axis=1)
+    np.testing.assert_allclose(norm.unnormalize(x)[inside], a[inside], atol=1e-5)
+    assert TD.ActionNorm.from_meta(json.loads(json.dumps(norm.to_meta()))) == norm
+
+
+def test_checkpoint_roundtrip_and_errors(tmp_path):
+    from effvla_jax.heads import fast as fh
+
+    cfg = scales.make_config("fast", "tiny", compute_dtype="bfloat16")
+    cfg = policy.with_fast_tokenizer(cfg, fh.synthetic_tokenizer(cfg.fast))
+    p = policy.create(jax.random.PRNGKey(2), cfg)
+    path = checkpoint.save(tmp_path / "c", p, cfg, {"step": 7})
+    checkpoint.save(tmp_path / "c", p, cfg, {"step": 8})           # replaces atomically
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["c"]     # no temp dirs left behind
+    p2, cfg2, meta = checkpoint.load(path)
+    assert cfg2 == cfg and meta == {"step": 8} and _leaves_equal(p, p2)
+    # A tensor of the wrong shape is named.
+    from effvla_jax import weights
+    flat = dict(weights.load_safetensors(path / "params.safetensors"))
+    k = next(x for x in flat if x.startswith("head."))
+    flat[k] = np.zeros((3,), flat[k].dtype)
+    weights.save_safetensors(path / "params.safetensors", flat)
+    with pytest.raises(CheckpointError, match=k.replace(".", r"\.")):
+        checkpoint.load(path)
+    with pytest.raises(CheckpointError, match="no such checkpoint"):
+        checkpoint.load(tmp_path / "nope")
+
+
+def _run(demo_dir, out, *extra):
+    return train.main(["--substrate", "effvla", "--scale", "tiny", "--stage", "B", "--data", str(demo_dir),
+                       "--out", str(out), "--batch", "4", "--steps", "4", "--ckpt-every", "2", "--log-every", "1",
+                       "--warmup", "1", "--lr", "1e-3", "--quiet", *extra])
+
+
+def test_resume_matches_uninterrupted(demo_dir, tmp_path):
+    full = _run(demo_dir, tmp_path / "full")
+    assert full["step"] == 4
+    killed = _run(demo_dir, tmp_path / "killed", "--stop-at", "3")     # dies after step 3, ckpt at step 2
+    assert killed == {"stopped_at": 3}
+    assert (tmp_path / "killed" / "ckpt" / "LATEST").read_text() == "step_0000002"
+    resumed = _run(demo_dir, tmp_path / "killed", "--resume")
+    assert resumed["step"] == 4
+    pa, cfa, ma = checkpoint.load(tmp_path / "full" / "final")
+    pb, cfb, mb = checkpoint.load(tmp_path / "killed" / "final")
+    assert cfa == cfb and _leaves_equal(pa, pb)
+    oa = checkpoint.load_extra(tmp_path / "full" / "ckpt" / "step_0000004", "opt_state", optim.init(pa))
+    ob = checkpoint.load_extra(tmp_path / "killed" / "ckpt" / "step_0000004", "opt_state", optim.init(pb))
+    assert _leaves_equal(oa, ob)
+    la = [json.loads(x) for x in (tmp_path / "full" / "log.jsonl").read_text().splitlines()]
+    lb = [json.loads(x) for x in (tmp_path / "killed" / "log.jsonl").read_text().splitlines()]
+    assert [r["loss"] for r in la] == [r["loss"] for r in lb if r["step"] != 3][:2] + [r["loss"] for r in lb][-2:]
+    assert all({"loss", "grad_norm", "lr", "step_time_s", "samples_per_s", "mfu"} <= r.keys() for r in la)
+    # The checkpoint records what an evaluator needs.
+    assert ma["obs"]["action_norm"]["low"] and ma["obs"]["image_size"] == 32 and ma["step"] == 4
+    # A second run into the same directory without --resume is refused.
+    with pytest.raises(SystemExit, match="already holds a run"):
+        _run(demo_dir, tmp_path / "full")
+
+
+def test_bad_data_fails_clearly(demo_dir, tmp_path):
+    broken = tmp_path / "broken"
+    shutil.copytree(demo_dir, broken)
+    shutil.rmtree(broken / "shard_00002")
+    with pytest.raises(demos.DemoError, match="shard_00002.*missing"):
+        _run(broken, tmp_path / "r1")
+    shutil.rmtree(broken)
+    shutil.copytree(demo_dir, broken)
+    f = broken / "shard_00000" / "agentview.npy"
+    np.save(f, np.load(f)[..., :1])                                  # 1 channel instead of 3
+    with pytest.raises(demos.DemoError, match="agentview images"):
+        _run(broken, tmp_path / "r2")
+    with pytest.raises(SystemExit, match="--data"):
+        train.main(["--scale", "tiny", "--out", str(tmp_path / "r3")])

@@ -1,0 +1,433 @@
+"""Behaviour cloning of any substrate at any scale on expert demonstrations.
+
+    python train.py demos --suites libero_spatial,libero_object --out data/demos/so      # generate demos
+    python train.py --substrate effvla --scale sim --stage B --data data/demos/so --out runs/effvla_sim \
+        --batch 64 --steps 20000 [--minutes 10] [--init CKPT] [--resume]
+    python train.py bench --substrate effvla --scale sim --batch 64 --record bench/results/train.jsonl
+
+Stage A trains the action head (+ projector) with V and L frozen (optimiser masks); stage B trains
+everything. Losses come from effvla_jax.policy.loss (L1, flow matching, FAST next-token). Masters are
+fp32, compute bf16 (fp32 on CPU by default); the batch is split over all local devices (jax.sharding,
+`--fsdp` also splits the large parameters); `--accum` micro-batches are summed per update.
+
+Run directory (--out): args.json, log.jsonl (one line per --log-every steps: loss, grad_norm, lr,
+step_time_s, samples_per_s, mfu, ...), ckpt/step_XXXXXXX/ (effvla_jax.checkpoint directories with the
+optimiser state; the last --keep are kept), ckpt/LATEST (name of the newest), final/ (the end
+checkpoint, what `eval.py --policy ckpt:RUN/final` loads). `--resume` continues from ckpt/LATEST bit for
+bit: batches and RNG streams are functions of (seed, step) and the LR schedule is stored.
+With `--minutes M` the run measures its step time during warm-up, fixes the step count that fits the
+budget (the cosine schedule then ends at the budget) and stops at the budget in any case.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from effvla_jax import checkpoint, optim, policy, scales
+from effvla_jax import train_step as TS
+from effvla_jax.train_data import ActionNorm, Batcher, obs_meta
+
+PEAK_BF16_TFLOPS = {"H100": 989.4, "H200": 989.4, "H800": 989.4, "A100": 312.0, "L40S": 362.0, "RTX 5090": 209.5}
+
+
+def peak_flops(override: float | None) -> float | None:
+    """Dense bf16 peak of the local devices (all together), or None where unknown (CPU)."""
+    if override:
+        return override * 1e12 * jax.local_device_count()
+    kind = jax.devices()[0].device_kind
+    for k, v in PEAK_BF16_TFLOPS.items():
+        if k in kind:
+            return v * 1e12 * jax.local_device_count()
+    return None
+
+
+def on_gpu() -> bool:
+    return jax.devices()[0].platform == "gpu"
+
+
+# ----------------------------------------------------------------------------- args
+
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--substrate", default="effvla", choices=policy.SUBSTRATES)
+    p.add_argument("--scale", default="sim", help="V/L/A (e.g. l/l/l) or tiny / sim")
+    p.add_argument("--stage", default="B", choices=["A", "B"])
+    p.add_argument("--data", default=None, help="demo directories, comma separated (python train.py demos)")
+    p.add_argument("--out", default=None, help="run directory (default runs/<substrate>-<scale>-<stage>)")
+    p.add_argument("--init", default=None, help="start from this checkpoint's params (e.g. the stage-A result)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from ckpt/LATEST")
+    p.add_argument("--batch", type=int, default=64, help="global batch per optimiser update")
+    p.add_argument("--accum", type=int, default=1, help="micro-batches per update (batch / accum each)")
+    p.add_argument("--steps", type=int, default=None,
+                   help="optimiser updates, the cosine ends here (default 20000; with --minutes: what fits)")
+    p.add_argument("--minutes", type=float, default=None, help="wall-clock budget; fixes the step count")
+    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--warmup", type=int, default=None, help="warm-up steps (default min(500, steps / 20), >= 10 with --minutes)")
+    p.add_argument("--min-lr-ratio", type=float, default=0.1)
+    p.add_argument("--weight-decay", type=float, default=0.0)
+    p.add_argument("--clip", type=float, default=1.0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--compute-dtype", default=None, help="bfloat16 (GPU default) or float32 (CPU default)")
+    p.add_argument("--no-augment", action="store_true")
+    p.add_argument("--fsdp", action="store_true", help="shard params / moments over devices (large scales)")
+    p.add_argument("--ckpt-every", type=int, default=1000)
+    p.add_argument("--keep", type=int, default=3, help="step checkpoints kept")
+    p.add_argument("--log-every", type=int, default=10)
+    p.add_argument("--peak-tflops", type=float, default=None, help="per-device peak for MFU (default: by device)")
+    p.add_argument("--rerun", default=None, help="also log scalars to this .rrd file (rerun-sdk)")
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--stop-at", type=int, default=None, help=argparse.SUPPRESS)   # tests: die after this step
+    a = p.parse_args(argv)
+    if a.batch < 1 or a.accum < 1 or a.batch % a.accum:
+        p.error(f"--batch {a.batch} must be a positive multiple of --accum {a.accum}")
+    n = jax.local_device_count()
+    if (a.batch // a.accum) % n:
+        p.error(f"micro-batch {a.batch // a.accum} must be divisible by the {n} local devices")
+    return a
+
+
+def build_config(a: argparse.Namespace) -> policy.PolicyConfig:
+    dt = a.compute_dtype or ("bfloat16" if on_gpu() else "float32")
+    return scales.make_config(a.substrate, a.scale, compute_dtype=dt, param_dtype="float32")
+
+
+def load_demos(spec: str | None):
+    from mjx_tasks.demos import DemoSet
+
+    if not spec:
+        raise SystemExit("train.py: --data DIR[,DIR...] is required (make demos with `python train.py demos`)")
+    return DemoSet([d for d in spec.split(",") if d])
+
+
+def fit_fast(cfg: policy.PolicyConfig, data, norm: ActionNorm, seed: int, n: int = 8192) -> policy.PolicyConfig:
+    """Fit the FAST BPE on normalised action chunks of the corpus (a random subset of frames)."""
+    from effvla_jax import fast_tokenizer
+
+    idx = np.random.default_rng(seed).choice(len(data), min(n, len(data)), replace=False)
+    chunks = norm.normalize(data.get(np.sort(idx), cfg.chunk)["actions"])
+    return policy.with_fast_tokenizer(cfg, fast_tokenizer.fit(chunks, cfg.fast))
+
+
+# ----------------------------------------------------------------------------- run directory
+
+class Run:
+    def __init__(self, out: Path):
+        self.out = out
+        self.ckpt = out / "ckpt"
+
+    def latest(self) -> Path | None:
+        f = self.ckpt / "LATEST"
+        if not f.is_file():
+            return None
+        p = self.ckpt / f.read_text().strip()
+        if not checkpoint.is_checkpoint(p):
+            raise SystemExit(f"train.py: {f} names {p.name}, which is not a complete checkpoint")
+        return p
+
+    def save(self, step: int, params, cfg, meta: dict, opt_state, keep: int) -> Path:
+        name = f"step_{step:07d}"
+        path = checkpoint.save(self.ckpt / name, params, cfg, meta, extra={"opt_state": opt_state})
+        tmp = self.ckpt / "LATEST.tmp"
+        tmp.write_text(name)
+        tmp.replace(self.ckpt / "LATEST")
+        olds = sorted(p for p in self.ckpt.glob("step_*") if p.is_dir() and p.name != name)
+        for p in olds[:max(0, len(olds) - (keep - 1))]:
+            shutil.rmtree(p, ignore_errors=True)
+        return path
+
+
+def log_line(f, rec: dict) -> None:
+    f.write(json.dumps(rec) + "\n")
+    f.flush()
+
+
+# ----------------------------------------------------------------------------- training
+
+def _to_float(m: dict) -> dict:
+    return {k: float(np.asarray(v)) for k, v in m.items()}
+
+
+def train(a: argparse.Namespace) -> dict:
+    out = Path(a.out or f"runs/{a.substrate}-{a.scale.replace('/', '')}-{a.stage}")
+    run = Run(out)
+    start_step, meta0, last = 0, {}, None
+    if a.resume:
+        last = run.latest()
+        if last is None:
+            raise SystemExit(f"train.py: --resume but {run.ckpt}/LATEST does not exist")
+        params, cfg, meta0 = checkpoint.load(last)
+        for k, v in meta0["train"].items():       # the run's own settings win over the command line
+            if getattr(a, k) != v:
+                print(f"[train] --resume: using the run's {k}={v!r}", file=sys.stderr)
+                setattr(a, k, v)
+        data = load_demos(a.data)
+        norm = ActionNorm.from_meta(meta0["obs"]["action_norm"])
+        start_step, total = int(meta0["step"]), int(meta0["total_steps"])
+        warmup = int(meta0["warmup_steps"])
+    else:
+        if (out / "ckpt" / "LATEST").exists():
+            raise SystemExit(f"train.py: {out} already holds a run; pass --resume or another --out")
+        data = load_demos(a.data)
+        norm = ActionNorm.fit(data.all_actions())
+        if a.init:
+            params, cfg, _ = checkpoint.load(a.init)
+            if cfg.substrate != a.substrate:
+                raise SystemExit(f"train.py: --init {a.init} is a {cfg.substrate!r} checkpoint, not {a.substrate!r}")
+            cfg = dataclasses.replace(cfg, compute_dtype=a.compute_dtype or cfg.compute_dtype)
+        else:
+            cfg = build_config(a)
+            if cfg.substrate == "fast":
+                cfg = fit_fast(cfg, data, norm, a.seed)
+            params = policy.create(jax.random.PRNGKey(a.seed), cfg)
+        # With --minutes and no --steps the count is fixed after calibration; until then "unbounded".
+        total = a.steps if a.steps is not None else (10**9 if a.minutes else 20000)
+        warmup = a.warmup if a.warmup is not None else min(500, max(min(total, 20000) // 20, 0))
+        if a.minutes:
+            warmup = max(warmup, 10)
+    mask = TS.stage_mask(a.stage)
+    opt_cfg = optim.AdamWConfig(lr=a.lr, weight_decay=a.weight_decay, clip_norm=a.clip,
+                                warmup_steps=min(warmup, total), total_steps=max(total, 1),
+                                min_lr_ratio=a.min_lr_ratio)
+    aug = TS.AugmentConfig(enabled=not a.no_augment)
+    batcher = Batcher(data, cfg, norm, a.batch, a.seed)
+    mesh = TS.make_mesh()
+    b0 = batcher.get(start_step)
+    opt_state = optim.init(params, mask)
+    if a.resume:
+        opt_state = checkpoint.load_extra(last, "opt_state", opt_state)
+    shard = TS.shardings(mesh, params, opt_state, b0, fsdp=a.fsdp)
+    params = jax.device_put(params, shard[0])
+    opt_state = jax.device_put(opt_state, shard[1])
+
+    def build(total_steps: int):
+        oc = TS.replace_total_steps(opt_cfg, total_steps)
+        return oc, TS.make_train_step(cfg, oc, mask, a.accum, aug, a.seed, shard)
+
+    opt_cfg, step_fn = build(total)
+    n_params = policy.count_params(params)
+    n_train = sum(policy.count_params(params[k]) for k in params if mask[k])
+    flops = flops_per_step(cfg, opt_cfg, mask, aug, a, params, opt_state, b0)
+    peak = peak_flops(a.peak_tflops)
+    args_rec = {**vars(a), "total_steps": total, "warmup_steps": opt_cfg.warmup_steps}
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "args.json").write_text(json.dumps(args_rec, indent=1))
+    meta_base = {"train": {k: getattr(a, k) for k in ("substrate", "scale", "stage", "batch", "accum", "seed",
+                                                      "lr", "data", "init")},
+                 "obs": obs_meta(cfg, norm, data.cameras[:cfg.num_images], data.image_size),
+                 "demo_counts": data.counts, "warmup_steps": opt_cfg.warmup_steps}
+    print(f"[train] {a.substrate} {cfg.scale} stage {a.stage}: {n_params / 1e6:.1f}M params "
+          f"({n_train / 1e6:.1f}M trainable), {len(data)} frames, batch {a.batch} x accum {a.accum} "
+          f"on {jax.local_device_count()} {jax.devices()[0].device_kind}, steps {start_step}->{total}",
+          file=sys.stderr)
+
+    rr = None
+    if a.rerun:
+        import rerun as rr
+        rr.init("effvla_train", spawn=False)
+        rr.save(a.rerun)
+    from mjx_tasks.progress import Progress
+
+    bar = None if a.quiet else Progress(total - start_step, desc="train", unit="step")
+    t_start = time.perf_counter()
+    deadline = t_start + a.minutes * 60 if a.minutes else None
+    # Calibrate on steps calib_at, calib_at + 1, both still inside warm-up (warmup >= 10 with --minutes).
+    calib_at = max(1, min(opt_cfg.warmup_steps - 2, 8)) if (a.minutes and not a.resume) else None
+    first_step_s = 0.0
+    logf = open(out / "log.jsonl", "a")
+    step, t_last, n_last, last_m = start_step, time.perf_counter(), 0, {}
+    batch = b0
+    try:
+        while step < total:
+            if deadline and time.perf_counter() > deadline:
+                print(f"\n[train] --minutes budget reached at step {step}", file=sys.stderr)
+                break
+            dev_batch = jax.device_put(batch, shard[2])
+            params, opt_state, m = step_fn(params, opt_state, dev_batch, jnp.int32(step))
+            step += 1
+            n_last += 1
+            if step < total:
+                batch = batcher.get(step)                # host work overlaps the device step
+            if step == start_step + 1:
+                jax.block_until_ready(params)
+                first_step_s = time.perf_counter() - t_start          # mostly compilation
+            if calib_at is not None and step == calib_at:
+                # Steps so far ran inside warm-up, whose LR does not depend on total_steps, so fixing
+                # the total now equals having run with it from the start.
+                jax.block_until_ready(params)
+                t0 = time.perf_counter()
+                for _ in range(2):
+                    params, opt_state, m = step_fn(params, opt_state, jax.device_put(batch, shard[2]),
+                                                   jnp.int32(step))
+                    step += 1
+                    batch = batcher.get(step)
+                jax.block_until_ready(params)
+                dt = (time.perf_counter() - t0) / 2
+                left = deadline - time.perf_counter() - first_step_s     # the rebuilt step compiles again
+                total = max(step + 1, step + int(left / dt * 0.97))
+                if a.steps is not None:
+                    total = min(total, a.steps)
+                opt_cfg, step_fn = build(total)
+                calib_at = None
+                print(f"\n[train] {dt * 1e3:.0f} ms/step: {total} steps fit --minutes {a.minutes}", file=sys.stderr)
+                if bar:
+                    bar.total = total - start_step
+            if a.stop_at is not None and step >= a.stop_at:
+                print(f"[train] --stop-at {a.stop_at}: exiting without a final checkpoint", file=sys.stderr)
+                return {"stopped_at": step}
+            if step % a.log_every == 0 or step == total:
+                mv = _to_float(m)
+                now = time.perf_counter()
+                dt = (now - t_last) / max(n_last, 1)
+                rec = {"step": step, **mv, "step_time_s": dt, "samples_per_s": a.batch / dt,
+                       "elapsed_s": now - t_start, "tflops": flops / dt / 1e12 if flops else None,
+                       "mfu": flops / dt / peak if flops and peak else None}
+                log_line(logf, rec)
+                if rr is not None:
+                    rr.set_time("step", sequence=step)
+                    for k, v in rec.items():
+                        if isinstance(v, float) and math.isfinite(v):
+                            rr.log(f"train/{k}", rr.Scalars(v))
+                last_m = rec
+                t_last, n_last = now, 0
+                if not np.isfinite(mv["loss"]):
+                    raise FloatingPointError(f"loss is {mv['loss']} at step {step}")
+            if bar:
+                bar.update(1, postfix=f"loss {last_m.get('loss', float('nan')):.4f} "
+                                      f"gn {last_m.get('grad_norm', float('nan')):.3f} lr {last_m.get('lr', 0):.2e}"
+                                      + (f" mfu {last_m['mfu']:.3f}" if last_m.get("mfu") else ""))
+            if step % a.ckpt_every == 0 and step < total:
+                run.save(step, params, cfg, {**meta_base, "step": step, "total_steps": total}, opt_state, a.keep)
+    finally:
+        logf.close()
+        if bar:
+            bar.close()
+    meta = {**meta_base, "step": step, "total_steps": total,
+            "train_minutes": (time.perf_counter() - t_start) / 60.0}
+    run.save(step, params, cfg, meta, opt_state, a.keep)
+    final = checkpoint.save(out / "final", params, cfg, meta)
+    print(f"[train] done: step {step}, loss {last_m.get('loss')}; checkpoint {final}\n"
+          f"        evaluate: python eval.py --policy ckpt:{final} --suite <suite>", file=sys.stderr)
+    return {"step": step, "final": str(final), "last": last_m}
+
+
+def flops_per_step(cfg, opt_cfg, mask, aug, a, params, opt_state, batch) -> float | None:
+    """XLA's FLOPs of one update: the accum=1 step on one micro-batch, times accum (XLA counts a scan
+    body once); falls back to the analytic estimate."""
+    micro = a.batch // a.accum
+    mb = jax.tree.map(lambda x: jax.ShapeDtypeStruct((micro,) + x.shape[1:], x.dtype), batch)
+    fn = TS.make_train_step(cfg, opt_cfg, mask, 1, aug, a.seed, donate=False)
+    sp = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), (params, opt_state))
+    try:
+        cost = fn.lower(sp[0], sp[1], mb, jnp.int32(0)).cost_analysis()
+        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+        f = float(cost["flops"]) if cost and cost.get("flops") else None
+    except Exception:  # noqa: BLE001 - best effort
+        f = None
+    if not f:
+        f = TS.analytic_flops(cfg, params, mask, micro)
+    return f * a.accum
+
+
+# ----------------------------------------------------------------------------- bench
+
+def bench(argv: list[str]) -> list[dict]:
+    """Throughput on synthetic batches (no demos needed): one record per batch size."""
+    p = argparse.ArgumentParser(prog="train.py bench")
+    p.add_argument("--substrate", default="effvla", choices=policy.SUBSTRATES)
+    p.add_argument("--scale", default="sim")
+    p.add_argument("--stage", default="B", choices=["A", "B"])
+    p.add_argument("--batches", default="64", help="comma list of global batch sizes to try (OOM recorded)")
+    p.add_argument("--accum", type=int, default=1)
+    p.add_argument("--steps", type=int, default=10, help="timed steps after 2 warm-up steps")
+    p.add_argument("--fsdp", action="store_true")
+    p.add_argument("--compute-dtype", default=None)
+    p.add_argument("--peak-tflops", type=float, default=None)
+    p.add_argument("--record", default=None, help="append one JSON line per batch size here")
+    a = p.parse_args(argv)
+    dt_name = a.compute_dtype or ("bfloat16" if on_gpu() else "float32")
+    cfg = scales.make_config(a.substrate, a.scale, compute_dtype=dt_name, param_dtype="float32")
+    if cfg.substrate == "fast":
+        from effvla_jax.heads import fast as fh
+        cfg = policy.with_fast_tokenizer(cfg, fh.synthetic_tokenizer(cfg.fast))
+    mask = TS.stage_mask(a.stage)
+    peak = peak_flops(a.peak_tflops)
+    recs = []
+    for B in [int(x) for x in a.batches.split(",")]:
+        rec: dict[str, Any] = {"substrate": a.substrate, "scale": cfg.scale, "stage": a.stage, "batch": B,
+                               "accum": a.accum, "devices": jax.local_device_count(),
+                               "device": jax.devices()[0].device_kind, "compute_dtype": dt_name, "fsdp": a.fsdp}
+        try:
+            params = policy.create(jax.random.PRNGKey(0), cfg)
+            opt_state = optim.init(params, mask)
+            batch = {k: np.asarray(v) for k, v in policy.fake_obs(cfg, B).items()}
+            batch["actions"] = np.random.default_rng(0).uniform(-1, 1, (B, cfg.chunk, cfg.action_dim)).astype(np.float32)
+            if cfg.substrate == "fast":
+                from effvla_jax.train_data import fast_ids_host
+                batch["fast_tokens"], batch["fast_mask"] = fast_ids_host(cfg, batch["actions"])
+            mesh = TS.make_mesh()
+            shard = TS.shardings(mesh, params, opt_state, batch, fsdp=a.fsdp)
+            params, opt_state = jax.device_put(params, shard[0]), jax.device_put(opt_state, shard[1])
+            oc = optim.AdamWConfig(lr=1e-5, warmup_steps=0, total_steps=1000)
+            fn = TS.make_train_step(cfg, oc, mask, a.accum, TS.AugmentConfig(), 0, shard)
+            ns = argparse.Namespace(batch=B, accum=a.accum, seed=0)
+            flops = flops_per_step(cfg, oc, mask, TS.AugmentConfig(), ns, params, opt_state, batch)
+            dev_b = jax.device_put(batch, shard[2])
+            t0 = time.perf_counter()
+            for s in range(2):
+                params, opt_state, m = fn(params, opt_state, dev_b, jnp.int32(s))
+            jax.block_until_ready(m)
+            rec["compile_s"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            for s in range(a.steps):
+                params, opt_state, m = fn(params, opt_state, dev_b, jnp.int32(s + 2))
+            jax.block_until_ready(m)
+            dt = (time.perf_counter() - t0) / a.steps
+            rec.update(fits=True, step_ms=dt * 1e3, samples_per_s=B / dt, flops_per_step=flops,
+                       tflops=flops / dt / 1e12 if flops else None,
+                       mfu=flops / dt / peak if flops and peak else None, loss=float(m["loss"]),
+                       params_m=policy.count_params(params) / 1e6)
+            try:
+                ms = jax.devices()[0].memory_stats() or {}
+                rec["peak_mem_gb"] = ms.get("peak_bytes_in_use", 0) / 2**30 or None
+            except Exception:  # noqa: BLE001
+                pass
+            del params, opt_state, dev_b
+        except Exception as e:  # noqa: BLE001 - OOM is a result here, not a crash
+            msg = str(e)
+            if "RESOURCE_EXHAUSTED" not in msg and "out of memory" not in msg.lower():
+                raise
+            rec.update(fits=False, error=msg.splitlines()[0][:300], samples_per_s=None, mfu=None)
+        print(json.dumps(rec), flush=True)
+        recs.append(rec)
+        if a.record:
+            Path(a.record).parent.mkdir(parents=True, exist_ok=True)
+            with open(a.record, "a") as f:
+                f.write(json.dumps(rec) + "\n")
+        jax.clear_caches()
+    return recs
+
+
+def main(argv: list[str] | None = None) -> Any:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] == "demos":
+        from mjx_tasks import demos
+        return demos.main(argv[1:])
+    if argv and argv[0] == "bench":
+        return bench(argv[1:])
+    return train(parse_args(argv))
+
+
+if __name__ == "__main__":
+    main()
