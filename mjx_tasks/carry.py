@@ -65,11 +65,19 @@ def main(argv: list[str] | None = None) -> None:
     pk = sub.add_parser("pack")
     pk.add_argument("--suites", default="libero_spatial")
     pk.add_argument("--out", required=True, type=Path)
+    pk.add_argument("--axes", default=None,
+                    help="pack the bundles built with the scene edits these LIBERO-Plus axes need (e.g. 'all'; "
+                         "perturbations.cells.env_requirements) instead of the default ones")
     up = sub.add_parser("unpack")
     up.add_argument("archive", type=Path)
     a = p.parse_args(argv)
     if a.cmd == "pack":
-        sizes = pack(a.suites.split(","), a.out)
+        edits = scene.DEFAULT_EDITS
+        if a.axes:
+            from perturbations import cells
+
+            edits = scene.SceneEdits(**cells.env_requirements(cells.parse_axes(a.axes))["edits"])
+        sizes = pack(a.suites.split(","), a.out, edits)
         for sid, n in sizes.items():
             print(f"{sid}: bundle {n / 2**20:.1f} MiB")
         print(f"{a.out}: {a.out.stat().st_size / 2**20:.1f} MiB compressed")

@@ -149,6 +149,27 @@ def cell(axis: str, key: jax.Array, level: int, scene: base.SceneInfo, tasks: An
     return pert
 
 
+def combine(perturbations: Sequence[dict]) -> dict:
+    """One perturbation applying several axes' cells to the same worlds: their model fields and other
+    entries side by side, their `qpos_delta`s summed (init moves the arm, layout the objects). Two
+    cells setting the same entry otherwise (e.g. two camera cells) are an error."""
+    out: dict = {}
+    for p in perturbations:
+        for k, v in p.items():
+            if k == "qpos_delta" and k in out:
+                out[k] = out[k] + v
+            elif k == "model":
+                clash = set(out.get("model", {})) & set(v)
+                if clash:
+                    raise ValueError(f"two cells set the model field(s) {sorted(clash)}")
+                out["model"] = {**out.get("model", {}), **v}
+            elif k in out:
+                raise ValueError(f"two cells set {k!r}")
+            else:
+                out[k] = v
+    return out
+
+
 def instructions(perturbation: dict | None, scene: base.SceneInfo, tasks: Any) -> list[str]:
     """Each world's instruction: the language axis's rewrite where the perturbation carries one, else
     the task's own instruction."""

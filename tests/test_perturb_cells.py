@@ -164,3 +164,18 @@ def test_bad_worlds_are_rejected(grid_scene):
         cells.cell("camera", jax.random.PRNGKey(0), 7, grid_scene, [0], [0])
     with pytest.raises(ValueError, match="unknown perturbation axis"):
         cells.cell("weather", jax.random.PRNGKey(0), 1, grid_scene, [0], [0])
+
+
+def test_combine_applies_several_axes_to_the_same_worlds(grid_scene):
+    tasks, eps, key = [0, 1], [2, 3], jax.random.PRNGKey(5)
+    parts = {a: cells.cell(a, key, 2, grid_scene, tasks, eps) for a in ("camera", "light", "init", "layout", "noise")}
+    both = cells.combine(list(parts.values()))
+    assert _equal(both["model"]["cam_pos"], parts["camera"]["model"]["cam_pos"])
+    assert _equal(both["model"]["light_dir"], parts["light"]["model"]["light_dir"])
+    np.testing.assert_array_equal(np.asarray(both["qpos_delta"]),
+                                  np.asarray(parts["init"]["qpos_delta"]) + np.asarray(parts["layout"]["qpos_delta"]))
+    assert _equal(both["image"], parts["noise"]["image"]) and _equal(both["layout"], parts["layout"]["layout"])
+    with pytest.raises(ValueError, match="cam_pos"):
+        cells.combine([parts["camera"], parts["camera"]])
+    with pytest.raises(ValueError, match="'image'"):
+        cells.combine([parts["noise"], parts["noise"]])
