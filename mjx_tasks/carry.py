@@ -25,8 +25,9 @@ def pack(suites: list[str], out: Path, edits: scene.SceneEdits = scene.DEFAULT_E
     root = paths.cache_root()
     files: list[Path] = []
     scenes: set[str] = set()
-    for s in suites:
-        for t in parse_tasks(None, get_suite(s)):
+    for entry in suites:
+        s, _, sel = entry.partition(":")  # "libero_object:0-2" packs only those tasks (and their scenes)
+        for t in parse_tasks(sel or None, get_suite(s)):
             spec_path = export_task(s, t)
             files += [spec_path, spec_path.with_name(f"{t:02d}_init.npy")]
             scenes.add(json.loads(spec_path.read_text())["scene"])
@@ -63,7 +64,8 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
     pk = sub.add_parser("pack")
-    pk.add_argument("--suites", default="libero_spatial")
+    pk.add_argument("--suites", default="libero_spatial", help="e.g. 'libero_spatial,libero_goal' or, for a "
+                    "subset of tasks, 'libero_object:0-2'")
     pk.add_argument("--out", required=True, type=Path)
     pk.add_argument("--axes", default=None,
                     help="pack the bundles built with the scene edits these LIBERO-Plus axes need (e.g. 'all'; "
