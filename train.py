@@ -81,6 +81,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--compute-dtype", default=None, help="bfloat16 (GPU default) or float32 (CPU default)")
     p.add_argument("--no-augment", action="store_true")
+    p.add_argument("--action-norm", default="none", choices=["none", "q99"],
+                   help="none: train on the env actions (eval sends the output as is); q99: normalise "
+                        "dims 0-5 by the corpus' 1st/99th percentiles (eval must unnormalise: meta obs.action_norm)")
     p.add_argument("--fsdp", action="store_true", help="shard params / moments over devices (large scales)")
     p.add_argument("--ckpt-every", type=int, default=1000)
     p.add_argument("--keep", type=int, default=3, help="step checkpoints kept")
@@ -180,7 +183,7 @@ def train(a: argparse.Namespace) -> dict:
         if (out / "ckpt" / "LATEST").exists():
             raise SystemExit(f"train.py: {out} already holds a run; pass --resume or another --out")
         data = load_demos(a.data)
-        norm = ActionNorm.fit(data.all_actions())
+        norm = ActionNorm.fit(data.all_actions(), a.action_norm)
         if a.init:
             params, cfg, _ = checkpoint.load(a.init)
             if cfg.substrate != a.substrate:

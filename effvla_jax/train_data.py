@@ -2,12 +2,11 @@
 
 The conventions here are the contract between training and evaluation (a checkpoint's meta records
 them, see `obs_meta`); the eval adapter must build observations with the same functions:
-- instruction -> `encode_instructions(cfg, texts)`: Qwen2.5 ChatML user turn (no system turn) when
-  the LM has the real Qwen vocabulary, else (tiny test scale) UTF-8 bytes folded into the vocab;
-  right-padded to cfg.max_text_tokens with a validity mask.
-- actions: dims 0-5 min-max normalised to [-1, 1] between the corpus' 1st and 99th percentiles
-  (OpenVLA-OFT's bounds_q99), clipped; the gripper (dim 6, already -1 / +1) passes through.
-  The policy predicts normalised actions; `ActionNorm.unnormalize` maps them back.
+- instruction -> `encode_instructions(cfg, texts)`, which is effvla_jax.sim_policy's (Qwen2.5 ChatML
+  with the default system turn, cut / right-padded to cfg.max_text_tokens, ids folded into toy vocabs).
+- actions: by default (`none`) the expert's env actions as they are (in [-1, 1]), so eval needs no
+  post-processing; `q99` min-max normalises dims 0-5 between the corpus' 1st / 99th percentiles
+  (OpenVLA-OFT's bounds_q99), and then eval must apply `ActionNorm.unnormalize` (checkpoint meta).
 - images: demo frames at their stored size; training augments (train_step.augment) and resizes to
   the model's size, evaluation only resizes (augment with enabled=False).
 - proprio: mjx_tasks.demos.proprio_vector (8-D), unnormalised.
@@ -27,7 +26,6 @@ from effvla_jax import policy
 
 __all__ = ["ActionNorm", "encode_instructions", "batch_frames", "Batcher", "obs_meta", "fast_ids_host"]
 
-QWEN_VOCAB_MIN = 151643     # an LM with at least this many ids uses the real Qwen2.5 tokenizer
 
 
 class Frames(Protocol):
@@ -41,70 +39,74 @@ class Frames(Protocol):
 # ----------------------------------------------------------------------------- instructions
 
 def encode_instructions(cfg: policy.PolicyConfig, texts: list[str]) -> tuple[np.ndarray, np.ndarray]:
-    """(tokens int32 [n, T], mask bool [n, T]) for cfg.max_text_tokens = T."""
-    T = cfg.max_text_tokens
-    toks = np.zeros((len(texts), T), np.int32)
-    mask = np.zeros((len(texts), T), bool)
-    if cfg.language.vocab_size >= QWEN_VOCAB_MIN:
-        from effvla_jax.tokenizer import QwenTokenizer
+    """(tokens int32 [n, T], mask bool [n, T]) for cfg.max_text_tokens = T: exactly what the
+    evaluation adapter (effvla_jax.sim_policy.encode_instructions) feeds the policy."""
+    from effvla_jax import sim_policy
 
-        tok = QwenTokenizer.load()
-        seqs = [tok.chat_prompt(t, system=None) for t in texts]
-    else:
-        hi = cfg.fast_ids()[0] if cfg.substrate == "fast" else cfg.language.vocab_size
-        seqs = [[b % hi for b in t.encode("utf-8")] for t in texts]
-    for i, s in enumerate(seqs):
-        if len(s) > T:
-            raise ValueError(f"instruction {texts[i]!r} needs {len(s)} tokens > max_text_tokens={T}")
-        if not s:
-            raise ValueError(f"instruction {i} is empty")
-        toks[i, :len(s)], mask[i, :len(s)] = s, True
-    return toks, mask
+    out = sim_policy.encode_instructions(cfg, list(texts))
+    if not out["token_mask"].any(axis=1).all():
+        raise ValueError("an instruction encodes to no tokens")
+    return out["tokens"], out["token_mask"]
 
 
 # ----------------------------------------------------------------------------- actions
 
 @dataclass(frozen=True)
 class ActionNorm:
-    low: tuple[float, ...]
-    high: tuple[float, ...]
+    """kind 'none': actions used as they are (the expert's are already in [-1, 1]; clipped), so the
+    policy's output is the env action, which is what eval's adapter sends. kind 'q99': dims marked
+    `normalized` mapped [low, high] -> [-1, 1] (bounds_q99); eval must then apply `unnormalize`
+    with the checkpoint's meta['obs']['action_norm']."""
+    kind: str = "none"
+    low: tuple[float, ...] = (-1.0,) * 7
+    high: tuple[float, ...] = (1.0,) * 7
     normalized: tuple[bool, ...] = (True,) * 6 + (False,)
 
     @staticmethod
-    def fit(actions: np.ndarray, max_rows: int = 1_000_000, seed: int = 0) -> "ActionNorm":
+    def fit(actions: np.ndarray, kind: str = "none", max_rows: int = 1_000_000, seed: int = 0) -> "ActionNorm":
+        if kind not in ("none", "q99"):
+            raise ValueError(f"action normalisation must be 'none' or 'q99', got {kind!r}")
         a = np.asarray(actions, np.float32)
         if a.ndim != 2 or a.shape[1] != 7 or not len(a):
             raise ValueError(f"ActionNorm.fit: actions must be [S, 7] with S > 0, got {a.shape}")
+        if kind == "none":
+            return ActionNorm()
         if len(a) > max_rows:
             a = a[np.random.default_rng(seed).choice(len(a), max_rows, replace=False)]
         lo, hi = np.quantile(a, 0.01, axis=0), np.quantile(a, 0.99, axis=0)
         hi = np.where(hi - lo < 1e-6, lo + 1e-6, hi)
-        return ActionNorm(tuple(map(float, lo)), tuple(map(float, hi)))
+        return ActionNorm("q99", tuple(map(float, lo)), tuple(map(float, hi)))
 
     def normalize(self, a: np.ndarray) -> np.ndarray:
+        if self.kind == "none":
+            return np.clip(a, -1.0, 1.0).astype(np.float32)
         lo, hi, m = np.asarray(self.low), np.asarray(self.high), np.asarray(self.normalized)
         n = np.clip(2.0 * (a - lo) / (hi - lo) - 1.0, -1.0, 1.0)
         return np.where(m, n, a).astype(np.float32)
 
     def unnormalize(self, x: Any) -> Any:
         """Works on numpy and jax arrays [..., 7]."""
+        if self.kind == "none":
+            return x
         lo, hi, m = np.asarray(self.low, np.float32), np.asarray(self.high, np.float32), np.asarray(self.normalized)
         xp = np if isinstance(x, np.ndarray) else __import__("jax.numpy", fromlist=["numpy"])
         return xp.where(m, (x + 1.0) * 0.5 * (hi - lo) + lo, x)
 
     def to_meta(self) -> dict:
-        return {"low": list(self.low), "high": list(self.high), "normalized": list(self.normalized)}
+        return {"kind": self.kind, "low": list(self.low), "high": list(self.high),
+                "normalized": list(self.normalized)}
 
     @staticmethod
     def from_meta(d: dict) -> "ActionNorm":
-        return ActionNorm(tuple(d["low"]), tuple(d["high"]), tuple(bool(x) for x in d["normalized"]))
+        return ActionNorm(d.get("kind", "q99"), tuple(d["low"]), tuple(d["high"]),
+                          tuple(bool(x) for x in d["normalized"]))
 
 
 def obs_meta(cfg: policy.PolicyConfig, norm: ActionNorm, cameras: tuple[str, ...], demo_image_size: int) -> dict:
     """What an evaluator needs to feed this policy; stored in the checkpoint meta under 'obs'."""
     return {"cameras": list(cameras), "image_size": cfg.vision.image_size, "demo_image_size": demo_image_size,
             "resize": "linear antialiased, no crop at eval", "proprio": "mjx_tasks.demos.proprio_vector",
-            "prompt": "qwen chatml user turn" if cfg.language.vocab_size >= QWEN_VOCAB_MIN else "utf8 bytes",
+            "prompt": "effvla_jax.sim_policy.encode_instructions", "obs_format": "effvla",
             "action_norm": norm.to_meta(), "chunk": cfg.chunk}
 
 

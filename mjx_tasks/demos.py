@@ -43,9 +43,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mjx_tasks import obs_format
+
 FORMAT = "effvla-demos/1"
 PROPRIO_LAYOUT = "eef_pos[3] + eef_axis_angle[3] (of eef_quat xyzw) + gripper_qpos[2]"
 PROPRIO_DIM = 8
+_EEF8 = obs_format.ObsFormat(proprio="eef8")
 
 
 class DemoError(ValueError):
@@ -56,18 +59,13 @@ class DemoError(ValueError):
 
 def quat_to_axis_angle(q: jax.Array) -> jax.Array:
     """xyzw quaternion(s) [..., 4] -> axis * angle [..., 3] (robosuite's quat2axisangle, batched)."""
-    w = jnp.clip(q[..., 3], -1.0, 1.0)
-    den = jnp.sqrt(jnp.maximum(1.0 - w * w, 0.0))
-    angle = 2.0 * jnp.arccos(w)
-    safe = jnp.where(den > 1e-8, den, 1.0)
-    return jnp.where((den > 1e-8)[..., None], q[..., :3] * (angle / safe)[..., None], 0.0)
+    return obs_format.quat2axisangle(q)
 
 
 def proprio_vector(obs: dict[str, jax.Array]) -> jax.Array:
-    """The 8-D proprio of PROPRIO_LAYOUT from the env's observation dict (batched or not). The policy
-    adapter in eval must use this same function."""
-    return jnp.concatenate([obs["eef_pos"], quat_to_axis_angle(obs["eef_quat"]), obs["gripper_qpos"]],
-                           axis=-1).astype(jnp.float32)
+    """The 8-D proprio of PROPRIO_LAYOUT from the env's observation dict (batched or not): the
+    `eef8` layout of mjx_tasks.obs_format, which the evaluation's policy adapter uses too."""
+    return obs_format.proprio(_EEF8, obs).astype(jnp.float32)
 
 
 # ----------------------------------------------------------------------------- writing

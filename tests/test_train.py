@@ -107,7 +107,8 @@ def test_batch_order_is_a_permutation_per_epoch():
 def test_action_norm_roundtrip():
     a = np.random.default_rng(0).normal(0, 0.3, (1000, 7)).astype(np.float32)
     a[:, 6] = np.sign(a[:, 6])
-    norm = TD.ActionNorm.fit(a)
+    assert np.array_equal(TD.ActionNorm.fit(a).normalize(a), np.clip(a, -1, 1))   # default: env actions
+    norm = TD.ActionNorm.fit(a, "q99")
     x = norm.normalize(a)
     assert x.min() >= -1 and x.max() <= 1 and np.array_equal(x[:, 6], a[:, 6])
     inside = np.all((a >= np.array(norm.low)) & (a <= np.array(norm.high)), axis=1)
@@ -163,7 +164,7 @@ def test_resume_matches_uninterrupted(demo_dir, tmp_path):
     assert [r["loss"] for r in la] == [r["loss"] for r in lb if r["step"] != 3][:2] + [r["loss"] for r in lb][-2:]
     assert all({"loss", "grad_norm", "lr", "step_time_s", "samples_per_s", "mfu"} <= r.keys() for r in la)
     # The checkpoint records what an evaluator needs.
-    assert ma["obs"]["action_norm"]["low"] and ma["obs"]["image_size"] == 32 and ma["step"] == 4
+    assert ma["obs"]["action_norm"]["kind"] == "none" and ma["obs"]["image_size"] == 32 and ma["step"] == 4
     # A second run into the same directory without --resume is refused.
     with pytest.raises(SystemExit, match="already holds a run"):
         _run(demo_dir, tmp_path / "full")
