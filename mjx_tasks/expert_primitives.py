@@ -1,0 +1,365 @@
+"""The expert's manipulation primitives: per phase, a target pose, a gripper command and the conditions
+to advance or restart. Pure JAX over one world (vmapped by mjx_tasks.expert).
+
+Every primitive returns a `Cmd` for the world's current phase and the values it latches (`Latch`):
+the grasp candidate chosen on entering the approach, the eef position on entering a grasp / release,
+the held object's offset and the carry height on entering the lift.
+
+  PICK  0 approach (hover 5 cm above the grasp, gripper aligned)  1 descend  2 close  3 lift (to a carry
+        height that clears every box along the way)  4 carry  5 lower (until the object is 1 cm above the
+        surface under the target, or stalls on it)  6 release  7 retreat
+  PULL  0 pre-grasp (6 cm in front of the handle, gripper horizontal)  1 insert  2 close  3 pull
+        (a carrot 5 cm ahead of the moving handle)  4 release  5 retreat
+  PUSH  0 pre-push (closed fingers 10 cm in front of the handle, pointing down and 30 degrees toward the
+        drawer so the fingertips lead the palm)  1 push  2 retreat
+  TWIST 0 approach  1 descend  2 close (on the knob's fin)  3 twist (about the joint axis)  4 release  5 retreat
+  DOOR  0 pre-push (beside the door face that must advance)  1 push (a carrot 0.3 rad ahead along the
+        door's arc)  2 retreat
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mjx_tasks import expert_geom_jax as G
+from mjx_tasks import expert_plan as P
+from mjx_tasks.expert_geometry import GripperGeometry
+
+PICK_PHASES = ("approach", "descend", "close", "lift", "carry", "lower", "release", "retreat")
+PULL_PHASES = ("pre-grasp", "insert", "close", "pull", "release", "retreat")
+PUSH_PHASES = ("pre-push", "push", "retreat")
+TWIST_PHASES = ("approach", "descend", "close", "twist", "release", "retreat")
+DOOR_PHASES = ("pre-push", "push", "retreat")
+OPEN, CLOSE = -1.0, 1.0
+HOVER = 0.05           # approach height above a grasp (m), and at least CLEAR above the object's top
+CLEAR = 0.03
+HAND_CLEARANCE = 0.06  # half side of the square around the eef path that the palm must clear when carrying
+CLOSE_STEPS, RELEASE_STEPS = 9, 6
+PROBE_COST = 0.1       # per gripper probe point inside another box: a colliding grasp loses to any free one
+TURN_IN_PLACE = 0.6    # rad: larger orientation errors are fixed before moving on
+ALIGNED = 0.15         # rad: orientation error accepted at a waypoint (the OSC keeps ~0.1 rad in some poses)
+PUSH_PITCH = np.radians(30.0)  # PUSH tilts the fingertips toward the drawer so they, not the palm, lead
+EMPTY_GAP = 0.004      # finger qpos gap under which closed fingers hold no handle / knob fin
+DOWN = jnp.array([0.0, 0.0, -1.0])
+ROW_KEYS = ("kind", "check_atom", "check_jadr", "check_op", "check_thr", "prereq", "body", "excl", "cand_pos",
+            "cand_axis", "cand_cost", "cand_ok", "bottom", "top", "radius", "target_type", "target_id", "target_top",
+            "target_excl", "jadr", "jsign", "jgoal", "point", "out_dir", "finger", "hinge_pos", "hinge_axis")
+
+
+class Tables(NamedTuple):
+    arrays: dict
+    eef_site: int
+    grip: GripperGeometry
+    site_finger: jax.Array
+    site_approach: jax.Array
+    probes: jax.Array      # [Q, 3] site-frame points on the fingers and the palm (collision probes)
+    home: jax.Array        # [3, 3] eef rotation at the robot's init pose: of two equivalent gripper yaws
+                           # the one nearer home keeps the wrist joint mid-range
+    floor: float
+
+
+def probe_points(g: GripperGeometry) -> np.ndarray:
+    lat = np.cross(g.approach, g.finger_axis)
+    pts = []
+    for s in (-1.0, 1.0):
+        for l in (-0.8, 0.0, 0.8):
+            for h in (g.tip + 0.004, 0.5 * (g.tip + g.palm), g.palm - 0.004):
+                pts.append((s * (g.half_open + 0.5 * g.finger_thick), l * g.finger_half_width, h))
+    for s in np.linspace(-0.95, 0.95, 21):  # 1 cm apart: a 6 mm drawer panel cannot slip between
+        for l in (-0.9, 0.0, 0.9):
+            # the palm at the grasp, the hand's top, and the corridor the hand lifts through
+            for h in (g.palm + 0.004, g.palm + 0.04, g.palm + 0.09, g.palm + 0.14):
+                pts.append((s * g.hand_half_len, l * g.hand_half_width, h))
+    p = np.asarray(pts)
+    return p[:, :1] * g.finger_axis + p[:, 1:2] * lat - p[:, 2:3] * g.approach
+
+
+def tables(plan: P.ExpertPlan, floor: float = 0.0) -> Tables:
+    arr = {k: jnp.asarray(getattr(plan, k)) for k in ROW_KEYS + ("num_sub", "boxes", "box_size", "finger_qadr")}
+    g = plan.grip
+    return Tables(arr, plan.eef_site, g, jnp.asarray(g.finger_axis, jnp.float32),
+                  jnp.asarray(g.approach, jnp.float32), jnp.asarray(probe_points(g), jnp.float32),
+                  jnp.asarray(plan.home, jnp.float32), floor)
+
+
+def row(tb: Tables, task: jax.Array, s) -> dict:
+    return {k: tb.arrays[k][task, s] for k in ROW_KEYS}
+
+
+class Obs(NamedTuple):
+    xpos: jax.Array
+    xmat: jax.Array
+    site_xpos: jax.Array
+    site_xmat: jax.Array
+    qpos: jax.Array
+    atoms: jax.Array
+    eef: jax.Array        # grip site position
+    R: jax.Array          # grip site rotation
+    gap: jax.Array        # finger opening (qpos units)
+    box_c: jax.Array
+    box_R: jax.Array
+    box_half: jax.Array   # world axis-aligned half extents
+
+
+def observe(tb: Tables, ob: dict) -> Obs:
+    site_xmat = ob["site_xmat"].reshape(-1, 3, 3)
+    c, R, half = G.box_aabbs(ob["geom_xpos"], ob["geom_xmat"], tb.arrays["boxes"], tb.arrays["box_size"])
+    q, fq = ob["qpos"], tb.arrays["finger_qadr"]
+    return Obs(ob["xpos"], ob["xmat"].reshape(-1, 3, 3), ob["site_xpos"], site_xmat, q, ob["atoms"],
+               ob["site_xpos"][tb.eef_site], site_xmat[tb.eef_site], q[fq[0]] - q[fq[1]], c, R, half)
+
+
+class Latch(NamedTuple):
+    cand: jax.Array
+    anchor: jax.Array
+    offset: jax.Array
+    height: jax.Array
+    rot: jax.Array
+
+
+class Cmd(NamedTuple):
+    pos: jax.Array
+    rot: jax.Array
+    grip: jax.Array
+    vmax: jax.Array
+    advance: jax.Array
+    fail: jax.Array
+    latch: Latch
+
+
+def _f(x) -> jax.Array:
+    return jnp.asarray(x, jnp.float32)
+
+
+def _pick_phase(phase: jax.Array, options: list) -> jax.Array:
+    """options[phase] (phase clipped to the list)."""
+    idx = jnp.clip(phase, 0, len(options) - 1)
+    return jnp.select([idx == i for i in range(len(options))], [jnp.asarray(o) for o in options])
+
+
+def _cmd(phase, targets, rots, grips, vmaxes, advances, fails, latch) -> Cmd:
+    return Cmd(_pick_phase(phase, targets), _pick_phase(phase, rots), _f(_pick_phase(phase, grips)),
+               _f(_pick_phase(phase, vmaxes)), _pick_phase(phase, advances), _pick_phase(phase, fails), latch)
+
+
+def path_target(eef: jax.Array, goal: jax.Array, rot_err: jax.Array, near: float = 0.02) -> jax.Array:
+    """Waypoint toward `goal` that never moves down and sideways at once: rise first when below the goal,
+    traverse at the higher of the two heights, descend only once above the goal; and while the gripper
+    is still far from its orientation (a turn from horizontal to vertical), turn in place, rising a little."""
+    far = jnp.linalg.norm(goal[:2] - eef[:2]) > near
+    low = eef[2] < goal[2] - 0.02
+    xy = jnp.where(far & low, eef[:2], goal[:2])
+    z = jnp.where(far, jnp.maximum(eef[2], goal[2]), goal[2])
+    turning = rot_err > TURN_IN_PLACE
+    xy = jnp.where(turning, eef[:2], xy)
+    z = jnp.where(turning, jnp.maximum(eef[2], z) + 0.005, z)
+    return jnp.concatenate([xy, z[None]])
+
+
+def idle(tb: Tables, ps, ob: Obs) -> Cmd:
+    latch = Latch(ps.cand, ps.anchor, ps.offset, ps.height, ps.rot)
+    f = jnp.zeros((), bool)
+    return Cmd(ob.eef, ob.R, _f(OPEN), _f(0.0), f, f, latch)
+
+
+def _stalled(ps, ob: Obs) -> jax.Array:
+    """The eef barely moved last step (pressing on something)."""
+    return (ps.timer > 3) & (jnp.linalg.norm(ob.eef - ps.prev) < 0.0015)
+
+
+def _choose(tb: Tables, r: dict, ps, ob: Obs, xb: jax.Array, Rb: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Grasp candidates in the world: (positions [K, 3], finger axes [K, 3], best index) - best by the
+    plan's cost, the yaw change from the current gripper, probe points of the open hand that would sit
+    inside other boxes, and a penalty on the candidate that already failed."""
+    cw = xb + r["cand_pos"] @ Rb.T
+    ca = G.horizontal(r["cand_axis"] @ Rb.T)
+    cur = tb.home @ tb.site_finger
+    rots = jax.vmap(lambda a: G.grip_frame(a, DOWN, tb.home, tb.site_finger, tb.site_approach))(ca)
+    probes = cw[:, None, :] + jnp.einsum("kij,qj->kqi", rots, tb.probes)
+    K, Q = probes.shape[:2]
+    hit = G.points_in_boxes(probes.reshape(-1, 3), ob.box_c, ob.box_R, tb.arrays["box_size"], r["excl"])
+    pen = hit.reshape(K, Q).sum(1)
+    cost = r["cand_cost"] + 0.03 * (1.0 - jnp.abs(ca @ cur)) + PROBE_COST * pen + jnp.where(r["cand_ok"], 0.0, 1e3)
+    cost = cost + jnp.where((jnp.arange(K) == ps.cand) & (ps.tries > 0), 0.05, 0.0)
+    return cw, ca, jnp.argmin(cost).astype(jnp.int32)
+
+
+def _surface(tb: Tables, ob: Obs, ignore: jax.Array, xy: jax.Array, radius, below=jnp.inf) -> jax.Array:
+    return G.surface_height(ob.box_c, ob.box_half, ignore, xy, radius, _f(tb.floor), below)
+
+
+def _target_point(r: dict, ob: Obs) -> jax.Array:
+    return jnp.where(r["target_type"] == P.TARGET_SITE, ob.site_xpos[r["target_id"]], ob.xpos[r["target_id"]])
+
+
+def _hover(tb: Tables, grasp: jax.Array, top: jax.Array) -> jax.Array:
+    """Above the grasp by HOVER, fingertips CLEAR above the object's top (low: a far reach stays feasible)."""
+    z = jnp.maximum(grasp[2] + HOVER, top + CLEAR - tb.grip.tip)
+    return jnp.concatenate([grasp[:2], z[None]])
+
+
+def pick(tb: Tables, r: dict, ps, ob: Obs, holds: jax.Array) -> Cmd:
+    g = tb.grip
+    phase, t = ps.phase, ps.timer
+    entry = t == 0
+    item = r["body"]
+    xi, Ri = ob.xpos[item], ob.xmat[item]
+    cw, ca, best = _choose(tb, r, ps, ob, xi, Ri)
+    cand = jnp.where((phase == 0) & entry, best, ps.cand)
+    gpos, gaxis = cw[cand], ca[cand]
+    Rg = G.grip_frame(gaxis, DOWN, tb.home, tb.site_finger, tb.site_approach)
+    hover = _hover(tb, gpos, xi[2] + r["top"])
+    anchor = jnp.where(entry & ((phase == 2) | (phase == 3) | (phase == 6)), ob.eef, ps.anchor)
+    offset = jnp.where(entry & ((phase == 3) | (phase == 4)), xi - ob.eef, ps.offset)
+    target = _target_point(r, ob)
+    # Carry height: the object's bottom 4 cm above every box along the straight path, the palm 2 cm above
+    # every box within the hand's reach of the eef's path.
+    ignore = r["excl"]
+    s = jnp.linspace(0.0, 1.0, 12)[:, None]
+    path = xi[:2] * (1 - s) + target[:2] * s
+    above_bottom = ob.eef[2] - (xi[2] + r["bottom"])
+    surf = jax.vmap(lambda p: _surface(tb, ob, ignore, p, r["radius"] + 0.02))(path).max()
+    surf_hand = jax.vmap(lambda p: _surface(tb, ob, ignore, p - offset[:2], HAND_CLEARANCE))(path).max()
+    h = jnp.maximum(jnp.maximum(surf + 0.04 + above_bottom, surf_hand + 0.02 - g.palm), ob.eef[2] + 0.04)
+    height = jnp.where(entry & (phase == 3), h, ps.height)
+    held = jnp.where(entry & (phase == 2), Rg, ps.rot)
+    place_xy = target[:2] - offset[:2]
+    held_above_bottom = -offset[2] - r["bottom"]
+    # Surfaces above the target region's top (a roof, the drawer above an open one) do not count.
+    place_z = _surface(tb, ob, ignore, target[:2], 0.8 * r["radius"], target[2] + r["target_top"]) + 0.012 \
+        + held_above_bottom
+    place = jnp.concatenate([place_xy, place_z[None]])
+    carry = jnp.concatenate([place_xy, height[None]])
+    lift = jnp.concatenate([anchor[:2], height[None]])
+    # A rim-held bowl swings about the grasp: its distance to the hand, not its offset, tells a drop.
+    slip = jnp.abs(jnp.linalg.norm(xi - ob.eef) - jnp.linalg.norm(offset))
+    near = lambda p, tol: jnp.linalg.norm(ob.eef - p) < tol  # noqa: E731
+    rot_err = G.rotation_error(Rg, ob.R)
+    aligned = rot_err < ALIGNED
+    f = jnp.zeros((), bool)
+    adv = [(near(hover, 0.012) & aligned & (t >= 2)) | (t >= 80),
+           near(gpos, 0.006) | (_stalled(ps, ob) & (t > 4)) | (t >= 40),
+           t >= CLOSE_STEPS,
+           (ob.eef[2] >= height - 0.01) | (t >= 40),
+           ((jnp.linalg.norm(ob.eef[:2] - place_xy) < 0.008) & (t >= 2)) | (t >= 100),
+           (ob.eef[2] <= place_z + 0.004) | (_stalled(ps, ob) & (t > 3)) | (t >= 50),
+           t >= RELEASE_STEPS,
+           near(anchor + jnp.array([0.0, 0.0, 0.10]), 0.02) | (t >= 25)]
+    # The finger gap cannot tell a thin rim (3-5 mm) from nothing (closing fingers creep toward 0): the
+    # object not following the hand is the test.
+    blocked = (t >= 10) & (ob.eef[2] < anchor[2] + 0.02)   # something above stops the lift
+    fails = [f, f, f, ((t > 2) & (slip > 0.03)) | blocked, slip > 0.04, slip > 0.04, f, f]
+    targets = [path_target(ob.eef, hover, rot_err), gpos, anchor, lift, carry, place, anchor,
+               anchor + jnp.array([0.0, 0.0, 0.10])]
+    grips = [OPEN, OPEN, CLOSE, CLOSE, CLOSE, CLOSE, OPEN, OPEN]
+    lower_speed = jnp.where(ob.eef[2] - place_z > 0.05, 0.05, 0.02)
+    vmax = [0.05, 0.025, 0.02, 0.03, 0.04, lower_speed, 0.02, 0.04]
+    return _cmd(phase, targets, [Rg] * 3 + [held] * 5, grips, vmax, adv, fails,
+                Latch(cand, anchor, offset, height, held))
+
+
+def _joint_reached(r: dict, ob: Obs) -> jax.Array:
+    return r["jsign"] * (ob.qpos[r["jadr"]] - r["jgoal"]) >= 0.0
+
+
+def pull(tb: Tables, r: dict, ps, ob: Obs, holds: jax.Array) -> Cmd:
+    phase, t = ps.phase, ps.timer
+    entry = t == 0
+    xb, Rb = ob.xpos[r["body"]], ob.xmat[r["body"]]
+    handle, out = xb + Rb @ r["point"], Rb @ r["out_dir"]
+    Rg = G.grip_frame(Rb @ r["finger"], -out, tb.home, tb.site_finger, tb.site_approach)
+    anchor = jnp.where(entry & ((phase == 2) | (phase == 4)), ob.eef, ps.anchor)
+    pre, grasp = handle + 0.06 * out, handle + 0.004 * out
+    back = anchor + 0.08 * out + jnp.array([0.0, 0.0, 0.04])
+    near = lambda p, tol: jnp.linalg.norm(ob.eef - p) < tol  # noqa: E731
+    rot_err = G.rotation_error(Rg, ob.R)
+    aligned = rot_err < ALIGNED
+    done = _joint_reached(r, ob) | holds
+    f = jnp.zeros((), bool)
+    adv = [(near(pre, 0.015) & aligned & (t >= 2)) | (t >= 100),
+           near(grasp, 0.006) | (_stalled(ps, ob) & near(grasp, 0.03) & (t > 4)) | (t >= 40),
+           t >= CLOSE_STEPS, done | (t >= 60), t >= RELEASE_STEPS, near(back, 0.02) | (t >= 25)]
+    fails = [f, f, f, (jnp.linalg.norm(ob.eef - handle) > 0.04) | (ob.gap < EMPTY_GAP), f, f]
+    targets = [path_target(ob.eef, pre, rot_err), grasp, anchor, handle + 0.05 * out, anchor, back]
+    grips = [OPEN, OPEN, CLOSE, CLOSE, OPEN, OPEN]
+    vmax = [0.05, 0.03, 0.02, 0.03, 0.02, 0.04]
+    return _cmd(phase, targets, [Rg] * 6, grips, vmax, adv, fails, Latch(ps.cand, anchor, ps.offset, ps.height, ps.rot))
+
+
+def push(tb: Tables, r: dict, ps, ob: Obs, holds: jax.Array) -> Cmd:
+    phase, t = ps.phase, ps.timer
+    entry = t == 0
+    xb, Rb = ob.xpos[r["body"]], ob.xmat[r["body"]]
+    handle, out = xb + Rb @ r["point"], Rb @ r["out_dir"]
+    approach = G.normalize(np.cos(PUSH_PITCH) * DOWN - np.sin(PUSH_PITCH) * G.horizontal(out))
+    Rg = G.grip_frame(G.horizontal(jnp.cross(G.UP, out)), approach, tb.home, tb.site_finger, tb.site_approach)
+    anchor = jnp.where(entry & (phase == 2), ob.eef, ps.anchor)
+    pre = handle + 0.10 * out
+    near = lambda p, tol: jnp.linalg.norm(ob.eef - p) < tol  # noqa: E731
+    rot_err = G.rotation_error(Rg, ob.R)
+    aligned = rot_err < ALIGNED
+    f = jnp.zeros((), bool)
+    adv = [(near(pre, 0.015) & aligned & (t >= 2)) | (t >= 100), _joint_reached(r, ob) | holds | (t >= 60),
+           near(anchor + 0.10 * out, 0.02) | (t >= 25)]
+    targets = [path_target(ob.eef, pre, rot_err), handle - 0.04 * out, anchor + 0.10 * out]
+    return _cmd(phase, targets, [Rg] * 3, [CLOSE] * 3, [0.05, 0.03, 0.04], adv, [f, f, f],
+                Latch(ps.cand, anchor, ps.offset, ps.height, ps.rot))
+
+
+def twist(tb: Tables, r: dict, ps, ob: Obs, holds: jax.Array) -> Cmd:
+    phase, t = ps.phase, ps.timer
+    entry = t == 0
+    xb, Rb = ob.xpos[r["body"]], ob.xmat[r["body"]]
+    cw, ca, best = _choose(tb, r, ps, ob, xb, Rb)
+    cand = jnp.where((phase == 0) & entry, best, ps.cand)
+    gpos = cw[cand]
+    Rg = G.grip_frame(ca[cand], DOWN, tb.home, tb.site_finger, tb.site_approach)
+    hover = gpos + jnp.array([0.0, 0.0, HOVER])
+    anchor = jnp.where(entry & ((phase == 2) | (phase == 4)), ob.eef, ps.anchor)
+    axis = Rb @ r["hinge_axis"]
+    turn = G.rotation(axis, r["jsign"] * 0.3) @ ob.R
+    held = jnp.where(entry & (phase == 4), ob.R, ps.rot)
+    near = lambda p, tol: jnp.linalg.norm(ob.eef - p) < tol  # noqa: E731
+    rot_err = G.rotation_error(Rg, ob.R)
+    aligned = rot_err < ALIGNED
+    f = jnp.zeros((), bool)
+    done = _joint_reached(r, ob) | holds
+    adv = [(near(hover, 0.012) & aligned & (t >= 2)) | (t >= 80),
+           near(gpos, 0.006) | (_stalled(ps, ob) & (t > 4)) | (t >= 40),
+           t >= CLOSE_STEPS, done, t >= RELEASE_STEPS, near(anchor + jnp.array([0.0, 0.0, 0.08]), 0.02) | (t >= 25)]
+    fails = [f, f, f, (t >= 40) | ((t >= 2) & (ob.gap < EMPTY_GAP)), f, f]
+    targets = [path_target(ob.eef, hover, rot_err), gpos, anchor, anchor, anchor, anchor + jnp.array([0.0, 0.0, 0.08])]
+    rots = [Rg, Rg, Rg, turn, held, held]
+    grips = [OPEN, OPEN, CLOSE, CLOSE, OPEN, OPEN]
+    vmax = [0.05, 0.025, 0.02, 0.02, 0.02, 0.04]
+    return _cmd(phase, targets, rots, grips, vmax, adv, fails, Latch(cand, anchor, ps.offset, ps.height, held))
+
+
+def door(tb: Tables, r: dict, ps, ob: Obs, holds: jax.Array) -> Cmd:
+    g = tb.grip
+    phase, t = ps.phase, ps.timer
+    entry = t == 0
+    xb, Rb = ob.xpos[r["body"]], ob.xmat[r["body"]]
+    p, hinge, axis = xb + Rb @ r["point"], xb + Rb @ r["hinge_pos"], Rb @ r["hinge_axis"]
+    normal = lambda x: G.horizontal(r["jsign"] * jnp.cross(axis, x - hinge))  # noqa: E731
+    n = normal(p)
+    ahead = hinge + G.rotation(axis, r["jsign"] * 0.3) @ (p - hinge)
+    na = normal(ahead)
+    low = jnp.array([0.0, 0.0, -0.03])
+    rot_for = lambda nn: G.grip_frame(G.horizontal(jnp.cross(G.UP, nn)), DOWN, tb.home, tb.site_finger,  # noqa: E731
+                                      tb.site_approach)
+    anchor = jnp.where(entry & (phase == 2), ob.eef, ps.anchor)
+    pre = p - (0.06 + g.hand_half_width) * n + low
+    near = lambda q, tol: jnp.linalg.norm(ob.eef - q) < tol  # noqa: E731
+    rot_err = G.rotation_error(rot_for(n), ob.R)
+    aligned = rot_err < ALIGNED
+    f = jnp.zeros((), bool)
+    back = anchor - 0.08 * n + jnp.array([0.0, 0.0, 0.03])
+    adv = [(near(pre, 0.015) & aligned & (t >= 2)) | (t >= 100), (holds & (t >= 2)) | (t >= 100),
+           near(back, 0.02) | (t >= 25)]
+    targets = [path_target(ob.eef, pre, rot_err), ahead - (g.hand_half_width - 0.005) * na + low, back]
+    return _cmd(phase, targets, [rot_for(n), rot_for(na), rot_for(n)], [CLOSE] * 3, [0.05, 0.03, 0.04], adv, [f, f, f],
+                Latch(ps.cand, anchor, ps.offset, ps.height, ps.rot))
