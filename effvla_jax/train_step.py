@@ -118,21 +118,22 @@ def make_mesh(devices: list | None = None) -> Mesh:
     return Mesh(devs.reshape(-1), ("data",))
 
 
-def _fsdp_spec(x: Any, n: int) -> P:
+def _fsdp_spec(x: Any, n: int, min_size: int) -> P:
     shape = np.shape(x)
-    if n > 1 and int(np.prod(shape)) >= (1 << 18):
+    if n > 1 and int(np.prod(shape)) >= min_size:
         for ax, d in enumerate(shape):
             if d % n == 0:
                 return P(*([None] * ax), "data")
     return P()
 
 
-def shardings(mesh: Mesh, params: Any, opt_state: Any, batch: Any, fsdp: bool = False
-              ) -> tuple[Any, Any, Any]:
+def shardings(mesh: Mesh, params: Any, opt_state: Any, batch: Any, fsdp: bool = False,
+              fsdp_min_size: int = 1 << 18) -> tuple[Any, Any, Any]:
     """(param, opt-state, batch) shardings: batch split on its leading axis; params replicated or
-    FSDP-split along their first axis divisible by the device count (moments follow params)."""
+    (fsdp) split along their first axis divisible by the device count when they hold at least
+    `fsdp_min_size` elements (small leaves stay replicated); moments follow their params."""
     n = mesh.devices.size
-    ps = lambda x: NamedSharding(mesh, _fsdp_spec(x, n) if fsdp else P())  # noqa: E731
+    ps = lambda x: NamedSharding(mesh, _fsdp_spec(x, n, fsdp_min_size) if fsdp else P())  # noqa: E731
     p_sh = jax.tree.map(ps, params)
     o_sh = optim.OptState(NamedSharding(mesh, P()), jax.tree.map(ps, opt_state.mu), jax.tree.map(ps, opt_state.nu))
     b_sh = jax.tree.map(lambda x: NamedSharding(mesh, P("data")), batch)
