@@ -174,7 +174,10 @@ def run(cfg: EngineConfig, policy_factory: PolicyFactory, store: grid_lib.Result
             if cfg.max_worlds > 64:
                 runtimes.clear()   # big batches: one scene's env at a time (GPU memory)
             d = len(jax.local_devices()[:n_dev])
-            rt = runtimes[key] = build_scene(cfg, b.suite, b.scene_tasks, -(-b.num_worlds // d), axes, policy_factory)
+            rt = build_scene(cfg, b.suite, b.scene_tasks, -(-b.num_worlds // d), axes, policy_factory)
+            if len(_device_list(cfg, rt.policy)) != d:   # a host-callback policy runs on one device
+                rt = build_scene(cfg, b.suite, b.scene_tasks, b.num_worlds, axes, policy_factory)
+            runtimes[key] = rt
         devs = _device_list(cfg, rt.policy)
         n_local = rt.env.num_worlds
         n = n_local * len(devs)

@@ -143,13 +143,13 @@ class ResultStore:
     def open(self, config: dict) -> None:
         """Start or resume: a directory written by a different config is refused (results would mix)."""
         self.root.mkdir(parents=True, exist_ok=True)
+        config = json.loads(json.dumps(config))   # as it will read back (tuples -> lists)
         self.config = config
         p = self.root / "config.json"
         if p.exists():
-            old = json.loads(p.read_text())
-            if old.get("result_config") != config.get("result_config"):
-                diff = sorted(k for k in set(old.get("result_config", {})) | set(config["result_config"])
-                              if old.get("result_config", {}).get(k) != config["result_config"].get(k))
+            old, new = json.loads(p.read_text()).get("result_config", {}), config.get("result_config", {})
+            if old != new:
+                diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
                 raise SystemExit(f"{self.root} holds results of a different configuration (differs in: "
                                  f"{', '.join(diff)}); pass another --name, or delete the directory")
         tmp = p.with_suffix(".tmp")
