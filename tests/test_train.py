@@ -184,3 +184,15 @@ def test_bad_data_fails_clearly(demo_dir, tmp_path):
         _run(broken, tmp_path / "r2")
     with pytest.raises(SystemExit, match="--data"):
         train.main(["--scale", "tiny", "--out", str(tmp_path / "r3")])
+
+
+def test_minutes_budget_fixes_the_schedule_exactly(demo_dir, tmp_path):
+    """--minutes calibrates inside warm-up, then fixes total_steps (capped by --steps): the run equals
+    one that had that total from the start."""
+    common = ["--warmup", "10", "--steps", "12", "--ckpt-every", "100"]
+    a = _run(demo_dir, tmp_path / "plain", *common)
+    b = _run(demo_dir, tmp_path / "budget", *common, "--minutes", "30")
+    assert a["step"] == b["step"] == 12
+    pa, _, _ = checkpoint.load(tmp_path / "plain" / "final")
+    pb, _, mb = checkpoint.load(tmp_path / "budget" / "final")
+    assert _leaves_equal(pa, pb) and mb["total_steps"] == 12
