@@ -72,7 +72,10 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--accum", type=int, default=1, help="micro-batches per update (batch / accum each)")
     p.add_argument("--steps", type=int, default=None,
                    help="optimiser updates, the cosine ends here (default 20000; with --minutes: what fits)")
-    p.add_argument("--minutes", type=float, default=None, help="wall-clock budget; fixes the step count")
+    p.add_argument("--minutes", type=float, default=None,
+                   help="training wall-clock budget (compilation included, summed over --resume); fixes the step count")
+    p.add_argument("--session-minutes", type=float, default=None,
+                   help="checkpoint and exit after this long (fit a job limit); continue with --resume")
     p.add_argument("--lr", type=float, default=1e-4)
     p.add_argument("--warmup", type=int, default=None, help="warm-up steps (default min(500, steps / 20), >= 10 with --minutes)")
     p.add_argument("--min-lr-ratio", type=float, default=0.1)
@@ -85,6 +88,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                    help="none: train on the env actions (eval sends the output as is); q99: normalise "
                         "dims 0-5 by the corpus' 1st/99th percentiles (eval must unnormalise: meta obs.action_norm)")
     p.add_argument("--fsdp", action="store_true", help="shard params / moments over devices (large scales)")
+    p.add_argument("--scan-layers", action="store_true", help="LM layers as one lax.scan (faster compile at l/l/l)")
+    p.add_argument("--attn-impl", default=None, help="xla (default) or cudnn (fused GPU attention)")
     p.add_argument("--ckpt-every", type=int, default=1000)
     p.add_argument("--keep", type=int, default=3, help="step checkpoints kept")
     p.add_argument("--log-every", type=int, default=10)
@@ -103,7 +108,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
 
 def build_config(a: argparse.Namespace) -> policy.PolicyConfig:
     dt = a.compute_dtype or ("bfloat16" if on_gpu() else "float32")
-    return scales.make_config(a.substrate, a.scale, compute_dtype=dt, param_dtype="float32")
+    return scales.make_config(a.substrate, a.scale, compute_dtype=dt, param_dtype="float32",
+                              scan_layers=True if a.scan_layers else None, attn_impl=a.attn_impl)
 
 
 def load_demos(spec: str | None):
@@ -227,7 +233,8 @@ def train(a: argparse.Namespace) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     (out / "args.json").write_text(json.dumps(args_rec, indent=1))
     meta_base = {"train": {k: getattr(a, k) for k in ("substrate", "scale", "stage", "batch", "accum", "seed",
-                                                      "lr", "data", "init")},
+                                                      "lr", "data", "init", "minutes", "min_lr_ratio",
+                                                      "weight_decay", "clip", "no_augment", "action_norm")},
                  "obs": obs_meta(cfg, norm, data.cameras[:cfg.num_images], data.image_size),
                  "demo_counts": data.counts, "warmup_steps": opt_cfg.warmup_steps}
     print(f"[train] {a.substrate} {cfg.scale} stage {a.stage}: {n_params / 1e6:.1f}M params "
@@ -244,7 +251,14 @@ def train(a: argparse.Namespace) -> dict:
 
     bar = None if a.quiet else Progress(total - start_step, desc="train", unit="step")
     t_start = time.perf_counter()
-    deadline = t_start + a.minutes * 60 if a.minutes else None
+    spent = float(meta0.get("train_seconds", 0.0))          # training time of earlier invocations
+    deadline = t_start + a.minutes * 60 - spent if a.minutes else None
+    pause_at = t_start + a.session_minutes * 60 if a.session_minutes else None
+    # Another invocation (after --session-minutes) compiles once more: budget for it.
+    recompiles = 2 if (a.session_minutes and a.minutes and a.session_minutes < a.minutes) else 1
+
+    def seconds() -> float:
+        return spent + time.perf_counter() - t_start
     # Calibrate on steps calib_at, calib_at + 1, both still inside warm-up (warmup >= 10 with --minutes).
     calib_at = max(1, min(opt_cfg.warmup_steps - 2, 8)) if (a.minutes and not a.resume) else None
     first_step_s = 0.0
@@ -256,6 +270,12 @@ def train(a: argparse.Namespace) -> dict:
             if deadline and time.perf_counter() > deadline:
                 print(f"\n[train] --minutes budget reached at step {step}", file=sys.stderr)
                 break
+            if pause_at and time.perf_counter() > pause_at:
+                run.save(step, params, cfg, {**meta_base, "step": step, "total_steps": total,
+                                             "train_seconds": seconds()}, opt_state, a.keep)
+                print(f"\n[train] --session-minutes {a.session_minutes}: checkpoint at step {step}; "
+                      f"continue with --resume", file=sys.stderr)
+                return {"paused_at": step, "total_steps": total}
             dev_batch = jax.device_put(batch, shard[2])
             params, opt_state, m = step_fn(params, opt_state, dev_batch, jnp.int32(step))
             step += 1
@@ -277,7 +297,7 @@ def train(a: argparse.Namespace) -> dict:
                     batch = batcher.get(step)
                 jax.block_until_ready(params)
                 dt = (time.perf_counter() - t0) / 2
-                left = deadline - time.perf_counter() - first_step_s     # the rebuilt step compiles again
+                left = deadline - time.perf_counter() - recompiles * first_step_s   # rebuilt steps compile again
                 total = max(step + 1, step + int(left / dt * 0.97))
                 if a.steps is not None:
                     total = min(total, a.steps)
@@ -311,13 +331,14 @@ def train(a: argparse.Namespace) -> dict:
                                       f"gn {last_m.get('grad_norm', float('nan')):.3f} lr {last_m.get('lr', 0):.2e}"
                                       + (f" mfu {last_m['mfu']:.3f}" if last_m.get("mfu") else ""))
             if step % a.ckpt_every == 0 and step < total:
-                run.save(step, params, cfg, {**meta_base, "step": step, "total_steps": total}, opt_state, a.keep)
+                run.save(step, params, cfg, {**meta_base, "step": step, "total_steps": total,
+                                             "train_seconds": seconds()}, opt_state, a.keep)
     finally:
         logf.close()
         if bar:
             bar.close()
-    meta = {**meta_base, "step": step, "total_steps": total,
-            "train_minutes": (time.perf_counter() - t_start) / 60.0}
+    meta = {**meta_base, "step": step, "total_steps": total, "train_seconds": seconds(),
+            "train_minutes": seconds() / 60.0}
     run.save(step, params, cfg, meta, opt_state, a.keep)
     final = checkpoint.save(out / "final", params, cfg, meta)
     print(f"[train] done: step {step}, loss {last_m.get('loss')}; checkpoint {final}\n"
@@ -355,12 +376,15 @@ def bench(argv: list[str]) -> list[dict]:
     p.add_argument("--accum", type=int, default=1)
     p.add_argument("--steps", type=int, default=10, help="timed steps after 2 warm-up steps")
     p.add_argument("--fsdp", action="store_true")
+    p.add_argument("--scan-layers", action="store_true")
+    p.add_argument("--attn-impl", default=None)
     p.add_argument("--compute-dtype", default=None)
     p.add_argument("--peak-tflops", type=float, default=None)
     p.add_argument("--record", default=None, help="append one JSON line per batch size here")
     a = p.parse_args(argv)
     dt_name = a.compute_dtype or ("bfloat16" if on_gpu() else "float32")
-    cfg = scales.make_config(a.substrate, a.scale, compute_dtype=dt_name, param_dtype="float32")
+    cfg = scales.make_config(a.substrate, a.scale, compute_dtype=dt_name, param_dtype="float32",
+                             scan_layers=True if a.scan_layers else None, attn_impl=a.attn_impl)
     if cfg.substrate == "fast":
         from effvla_jax.heads import fast as fh
         cfg = policy.with_fast_tokenizer(cfg, fh.synthetic_tokenizer(cfg.fast))
@@ -370,6 +394,7 @@ def bench(argv: list[str]) -> list[dict]:
     for B in [int(x) for x in a.batches.split(",")]:
         rec: dict[str, Any] = {"substrate": a.substrate, "scale": cfg.scale, "stage": a.stage, "batch": B,
                                "accum": a.accum, "devices": jax.local_device_count(),
+                               "scan_layers": a.scan_layers, "attn_impl": a.attn_impl or "xla",
                                "device": jax.devices()[0].device_kind, "compute_dtype": dt_name, "fsdp": a.fsdp}
         try:
             params = policy.create(jax.random.PRNGKey(0), cfg)

@@ -196,3 +196,14 @@ def test_minutes_budget_fixes_the_schedule_exactly(demo_dir, tmp_path):
     pa, _, _ = checkpoint.load(tmp_path / "plain" / "final")
     pb, _, mb = checkpoint.load(tmp_path / "budget" / "final")
     assert _leaves_equal(pa, pb) and mb["total_steps"] == 12
+
+
+def test_session_pause_and_resume_equals_one_run(demo_dir, tmp_path):
+    a = _run(demo_dir, tmp_path / "one")
+    p = _run(demo_dir, tmp_path / "two", "--session-minutes", "0.0001")     # pauses at its first check
+    assert "paused_at" in p and p["paused_at"] < 4
+    b = _run(demo_dir, tmp_path / "two", "--resume")
+    assert a["step"] == b["step"] == 4
+    pa, _, _ = checkpoint.load(tmp_path / "one" / "final")
+    pb, _, mb = checkpoint.load(tmp_path / "two" / "final")
+    assert _leaves_equal(pa, pb) and mb["train_seconds"] > 0
