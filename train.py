@@ -3,7 +3,8 @@
     python train.py demos --suites libero_spatial,libero_object --out data/demos/so      # generate demos
     python train.py --substrate effvla --scale sim --stage B --data data/demos/so --out runs/effvla_sim \
         --batch 64 --steps 20000 [--minutes 10] [--init CKPT] [--resume]
-    python train.py bench --substrate effvla --scale sim --batch 64 --record bench/results/train.jsonl
+    python train.py bench --substrate effvla --scale sim --batches 64,128 --record bench/results/train.jsonl
+    python train.py record-success --ckpt RUN/final --summary EVAL.json --suite S   # policy_success.jsonl
 
 Stage A trains the action head (+ projector) with V and L frozen (optimiser masks); stage B trains
 everything. Losses come from effvla_jax.policy.loss (L1, flow matching, FAST next-token). Masters are
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import gc
 import json
 import math
 import os
@@ -431,12 +433,14 @@ def bench(argv: list[str]) -> list[dict]:
                 rec["peak_mem_gb"] = ms.get("peak_bytes_in_use", 0) / 2**30 or None
             except Exception:  # noqa: BLE001
                 pass
-            del params, opt_state, dev_b
         except Exception as e:  # noqa: BLE001 - OOM is a result here, not a crash
             msg = str(e)
             if "RESOURCE_EXHAUSTED" not in msg and "out of memory" not in msg.lower():
                 raise
             rec.update(fits=False, error=msg.splitlines()[0][:300], samples_per_s=None, mfu=None)
+        finally:
+            params = opt_state = dev_b = fn = batch = m = None     # free the device buffers before the next size
+            gc.collect()
         print(json.dumps(rec), flush=True)
         recs.append(rec)
         if a.record:
@@ -447,6 +451,28 @@ def bench(argv: list[str]) -> list[dict]:
     return recs
 
 
+def record_success(argv: list[str]) -> dict:
+    """Join a trained checkpoint's meta with an eval summary into one policy_success.jsonl record."""
+    p = argparse.ArgumentParser(prog="train.py record-success")
+    p.add_argument("--ckpt", required=True, help="the evaluated checkpoint (RUN/final)")
+    p.add_argument("--summary", required=True, help="eval.py --out JSON of one suite")
+    p.add_argument("--suite", required=True)
+    p.add_argument("--out", default="bench/results/policy_success.jsonl")
+    a = p.parse_args(argv)
+    _, cfg, meta = checkpoint.load(a.ckpt)
+    summ = json.loads(Path(a.summary).read_text())
+    rec = {"substrate": cfg.substrate, "scale": cfg.scale, "suite": a.suite, "episodes": summ["episodes"],
+           "success_rate": summ["success_rate"], "se": summ.get("se"),
+           "train_minutes": meta.get("train_minutes"), "train_steps": meta.get("step"),
+           "batch": meta.get("train", {}).get("batch"), "data": meta.get("train", {}).get("data"),
+           "device": jax.devices()[0].device_kind, "ckpt": str(a.ckpt), "eval_run": summ.get("run_dir")}
+    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    with open(a.out, "a") as f:
+        f.write(json.dumps(rec) + "\n")
+    print(json.dumps(rec))
+    return rec
+
+
 def main(argv: list[str] | None = None) -> Any:
     argv = sys.argv[1:] if argv is None else argv
     if argv and argv[0] == "demos":
@@ -454,6 +480,8 @@ def main(argv: list[str] | None = None) -> Any:
         return demos.main(argv[1:])
     if argv and argv[0] == "bench":
         return bench(argv[1:])
+    if argv and argv[0] == "record-success":
+        return record_success(argv[1:])
     return train(parse_args(argv))
 
 
