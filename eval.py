@@ -287,7 +287,9 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
                "successes": pooled.successes, "success_rate": pooled.rate, "se": pooled.se,
                "cells": len(records), **{k: v for k, v in stats.items()},
                "env_steps_per_s": stats["env_steps"] / stats["rollout_s"] if stats["rollout_s"] else None,
-               "total_wall_s": wall, "gpu_mem_gb": _gpu_mem_gb(), "tables": {k: str(v) for k, v in paths.items()},
+               "total_wall_s": wall, "gpu_mem_gb": _gpu_mem_gb(),
+               # over every finished cell, this invocation's and earlier (resumed) ones: rollout time, episode steps
+               "grid_rollout_s": sum(r["wall_s"] for r in records), "grid_env_steps": sum(r["env_steps"] for r in records), "tables": {k: str(v) for k, v in paths.items()},
                **{k: config[k] for k in ("command", "git_commit", "device", "date")}}
     _write_json(store.root / "summary.json", summary)
     if a.out:
@@ -349,7 +351,8 @@ def append_records(path: Path, records: list[dict], summary: dict, max_steps: in
 def append_bench(path: Path, summary: dict, g: dict) -> None:
     """One record per eval run (bench/results/eval_grid.jsonl)."""
     keys = ("policy", "episodes", "success_rate", "cells", "env_steps", "env_steps_per_s", "gpu_mem_gb",
-            "compile_s", "rollout_s", "cells_skipped", "device", "git_commit", "date", "command")
+            "compile_s", "rollout_s", "sim_steps", "cells_skipped", "grid_rollout_s", "grid_env_steps", "device",
+            "git_commit", "date", "command")
     rec = {**{k: summary[k] for k in keys}, "wall_s": summary["total_wall_s"], "suites": g["suites"],
            "axes": g["axes"], "levels": g["levels"], "episodes_per_cell": g["episodes_per_cell"],
            "max_worlds": g["max_worlds"]}
