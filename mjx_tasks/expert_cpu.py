@@ -10,13 +10,14 @@ up to float32 round-off (same model, controller and step sequence).
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
+import subprocess
 import sys
 import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from mjx_tasks import cpu_reference, expert, expert_plan, expert_primitives, paths, predicates, scene
@@ -52,30 +53,40 @@ class CpuExpert:
         return np.asarray(self._atoms(d.xpos.astype(np.float32), d.site_xpos.astype(np.float32),
                                       d.site_xmat.astype(np.float32), d.qpos.astype(np.float32), geom, valid))
 
-    def run(self, init_index: int, max_steps: int | None = None, trace: bool = False) -> dict:
-        env = self.env
-        env.reset_to(self.init_states[init_index])
+    def reset(self, init_index: int, qpos_edit: dict[int, float] | None = None) -> None:
+        """Load an init state (optionally with some qpos entries overwritten, e.g. a drawer opened) and settle."""
+        state = np.array(self.init_states[init_index], np.float64)
+        for adr, q in (qpos_edit or {}).items():
+            state[1 + adr] = q
+        self.env.reset_to(state)
         for _ in range(SETTLE_STEPS):
-            env.step(np.asarray(SETTLE_ACTION))
-        ps = jax.tree_util.tree_map(lambda x: x[0], expert.initial_state(1))
-        horizon = self.horizon if max_steps is None else min(max_steps, self.horizon)
-        log, success, t = [], False, 0
+            self.env.step(np.asarray(SETTLE_ACTION))
+
+    def steps(self, horizon: int, ps: expert.ExpertState | None = None):
+        """Drive the expert from the env's current state: yields (t, expert state before the step, its
+        command, the action, the goal atoms after the step, the expert state after it) for t = 1..horizon."""
+        if ps is None:
+            ps = jax.tree_util.tree_map(lambda x: x[0], expert.initial_state(1))
         for t in range(1, horizon + 1):
-            atoms = self.atoms()
-            ob = expert.numpy_obs(env.data, 0, atoms)
-            sub, phase = int(ps.sub), int(ps.phase)
-            action, ps, cmd = self._step(ps, ob)
-            a = np.asarray(action, np.float64)
+            ob = expert.numpy_obs(self.env.data, 0, self.atoms())
+            action, nxt, cmd = self._step(ps, ob)
+            self.env.step(np.asarray(action, np.float64))
+            yield t, ps, cmd, np.asarray(action), self.atoms(), nxt
+            ps = nxt
+
+    def run(self, init_index: int, max_steps: int | None = None, trace: bool = False) -> dict:
+        self.reset(init_index)
+        horizon = self.horizon if max_steps is None else min(max_steps, self.horizon)
+        log, success, t, ps = [], False, 0, None
+        for t, before, cmd, a, atoms, ps in self.steps(horizon):
             if trace:
-                R = env.data.site_xmat[self.plan.eef_site].reshape(3, 3)
-                rot_err = float(np.linalg.norm(np.asarray(expert_primitives.G.axis_angle(np.asarray(cmd.rot) @ R.T))))
-                log.append({"t": t, "sub": sub, "phase": phase, "eef": env.eef_pos.round(4).tolist(),
-                            "target": np.asarray(cmd.pos).round(4).tolist(), "rot_err": round(rot_err, 3),
-                            "gap": float(ob["qpos"][self.plan.finger_qadr[0]] - ob["qpos"][self.plan.finger_qadr[1]]),
-                            "action": a.round(3).tolist(), "atoms": atoms.tolist(),
-                            "item": env.data.xpos[self.plan.body[0, min(sub, self.plan.kind.shape[1] - 1)]].round(4).tolist()})
-            env.step(a)
-            if self.atoms().all():
+                d = self.env.data
+                sub = int(before.sub)
+                log.append({"t": t, "sub": sub, "phase": int(before.phase), "eef": self.env.eef_pos.round(4).tolist(),
+                            "target": np.asarray(cmd.pos).round(4).tolist(), "action": a.round(3).tolist(),
+                            "atoms": atoms.tolist(),
+                            "item": d.xpos[self.plan.body[0, min(sub, self.plan.kind.shape[1] - 1)]].round(4).tolist()})
+            if atoms.all():
                 success = True
                 break
         out = {"suite": self.suite, "task": self.task, "init_index": init_index, "success": success, "steps": t,
@@ -85,6 +96,23 @@ class CpuExpert:
         return out
 
 
+def _append(path: Path, rec: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("a") as f:
+        f.write(json.dumps(rec) + "\n")
+
+
+def _provenance(argv: list[str] | None) -> dict:
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                                cwd=Path(__file__).resolve().parents[1], check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        commit = "unknown"
+    args = sys.argv[1:] if argv is None else argv
+    return {"device": "cpu", "date": datetime.date.today().isoformat(), "git_commit": commit,
+            "command": "python -m mjx_tasks.expert_cpu " + " ".join(args)}
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--suite", default="libero_spatial")
@@ -92,6 +120,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--first", type=int, default=0, help="first init index")
     p.add_argument("--out", default=None, help="append one JSON line per episode here")
+    p.add_argument("--record", default=None,
+                   help="append one JSON line per task (device 'cpu'), e.g. bench/results/expert_cpu.jsonl")
     a = p.parse_args(argv)
     tasks = parse_tasks(a.tasks, get_suite(a.suite))
     out = Path(a.out) if a.out else None
@@ -108,6 +138,10 @@ def main(argv: list[str] | None = None) -> None:
                     f.write(json.dumps(r) + "\n")
         n = sum(r["success"] for r in recs)
         table[task] = n
+        if a.record:
+            _append(Path(a.record), {**_provenance(argv), "suite": a.suite, "task": task, "episodes": len(recs),
+                                     "first_init": a.first, "success_rate": n / len(recs),
+                                     "failures": [r["init_index"] for r in recs if not r["success"]]})
         print(f"{a.suite} task {task}: {n}/{len(recs)} ({time.perf_counter() - t0:.0f} s) "
               f"plan {' -> '.join(ex.plan.subgoal_names(0))}; failures "
               f"{[(r['init_index'], r['sub'], r['phase']) for r in recs if not r['success']]}", flush=True)

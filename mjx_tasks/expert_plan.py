@@ -15,13 +15,17 @@ one batch and the policy (mjx_tasks.expert) is a pure function of these tables a
 from __future__ import annotations
 
 import copy
+import hashlib
+import os
 from dataclasses import dataclass, fields
+from pathlib import Path
 from typing import Any
 
 import mujoco
 import numpy as np
 
 from mjx_tasks import expert_geometry as geo
+from mjx_tasks import paths
 
 NONE, PICK, PULL, PUSH, TWIST, DOOR = range(6)
 KIND_NAMES = ("none", "pick", "pull", "push", "twist", "door")
@@ -117,6 +121,40 @@ def _upright_frame(R: np.ndarray) -> np.ndarray:
     return np.stack([x, np.cross(up, x), up], axis=1)
 
 
+# Bump when geo.grasp_candidates changes: cached results are keyed by its exact inputs and this version.
+GRASP_VERSION = 1
+
+
+def grasp_cache_dir() -> Path:
+    return paths.cache_root() / "expert_grasps"
+
+
+def cached_grasps(points: np.ndarray, grip: geo.GripperGeometry, centre_xy: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """geo.grasp_candidates as arrays (positions [K, 3], axes [K, 3], costs [K]), memoised on disk: the
+    search takes seconds per object and every env build of a scene repeats it. The key hashes the exact
+    inputs, so a cached entry is always the search's own answer."""
+    h = hashlib.sha1(f"v{GRASP_VERSION}".encode())
+    for arr in (points, centre_xy, *(np.atleast_1d(getattr(grip, f.name)) for f in fields(grip))):
+        h.update(np.ascontiguousarray(arr, np.float64).tobytes())
+    path = grasp_cache_dir() / f"{h.hexdigest()}.npz"
+    if path.exists():
+        with np.load(path) as z:
+            return z["pos"], z["axis"], z["cost"]
+    cands = geo.grasp_candidates(points, grip, centre_xy)
+    pos = np.array([c.pos for c in cands]).reshape(-1, 3)
+    axis = np.array([c.axis for c in cands]).reshape(-1, 3)
+    cost = np.array([c.cost for c in cands], np.float64)
+    try:  # a read-only or full cache only costs the next build the search again
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
+        np.savez(tmp, pos=pos, axis=axis, cost=cost)
+        os.replace(tmp, path)
+    except OSError:
+        pass
+    return pos, axis, cost
+
+
 def body_grasps(m, d, body: int, grip, centre_local: np.ndarray, cache: dict) -> dict[str, Any]:
     """Grasp candidates of a body (eef positions and finger axes in its own frame) and its upright extent
     (bottom / top / horizontal radius around its origin), cached per body and tilt."""
@@ -127,12 +165,12 @@ def body_grasps(m, d, body: int, grip, centre_local: np.ndarray, cache: dict) ->
         geoms = geo.subtree_geoms(m, body)
         pts = geo.voxel_downsample(geo.box_points(m, d, geoms))
         up_pts = ((pts - d.xpos[body]) @ R) @ F          # body frame, then upright-frame coordinates
-        cands = geo.grasp_candidates(up_pts, grip, (F.T @ centre_local)[:2])
-        if not cands:
+        pos, axis, cost = cached_grasps(up_pts, grip, (F.T @ centre_local)[:2])
+        if not len(cost):
             name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, body)
             raise ValueError(f"no top-down grasp found for {name}")
-        cache[key] = dict(cand_pos=[F @ c.pos for c in cands], cand_axis=[F @ c.axis for c in cands],
-                          cand_cost=[c.cost for c in cands], bottom=float(up_pts[:, 2].min()),
+        cache[key] = dict(cand_pos=list(pos @ F.T), cand_axis=list(axis @ F.T),
+                          cand_cost=list(cost), bottom=float(up_pts[:, 2].min()),
                           top=float(up_pts[:, 2].max()), radius=float(np.linalg.norm(up_pts[:, :2], axis=1).max()))
     return cache[key]
 
