@@ -263,3 +263,26 @@ def test_bad_input_is_rejected(scene):
         scene_distractors.add(mujoco.MjSpec(), plain, -1)
     with pytest.raises(ValueError, match="already has distractors"):
         scene_distractors.add(mujoco.MjSpec(), m, 1)
+
+
+def test_a_floor_scene_of_libero_object_shifts_and_places_without_penetration():
+    """libero_object's objects stand on the floor (no table): the layout still shifts all of them by the
+    level's distance and places every distractor, with no new penetration and objects settling in place."""
+    sc = _scene_info("libero_object", (0,), EDITS)
+    tb = tables(sc)
+    st = scene_distractors.pad_states(np.load(paths.task_dir("libero_object") / "00_init.npy"), sc.mj_model)
+    p = layout.resolve(layout.sample(jax.random.PRNGKey(5), 5, sc), sc, 0, st[0])
+    delta = np.asarray(p["qpos_delta"], np.float64)
+    assert np.asarray(p["layout"]["placed"]).sum() == layout.COUNT[5]
+    assert np.asarray(p["layout"]["shifted"]).all()
+    for a in tb.obj_qadr:
+        assert abs(np.linalg.norm(delta[a:a + 2]) - layout.SHIFT_M[5]) < 1e-6
+    base_env, env = _cpu(sc, 0, st[0]), _cpu(sc, 0, st[0] + np.r_[0, delta, np.zeros(sc.mj_model.nv)])
+    before, after = _penetration(sc.mj_model, base_env.data), _penetration(sc.mj_model, env.data)
+    for pair, dist in after.items():
+        assert dist > min(before.get(pair, 0.0), 0.0) - 2e-3, (pair, dist)
+    for _ in range(15):
+        base_env.step(np.asarray(SETTLE_ACTION))
+        env.step(np.asarray(SETTLE_ACTION))
+    for a in tb.obj_qadr:
+        np.testing.assert_allclose(env.data.qpos[a:a + 2] - base_env.data.qpos[a:a + 2], delta[a:a + 2], atol=0.01)
