@@ -97,6 +97,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     r.add_argument("--record", default=None, help="append one JSON line per task of unperturbed cells (bench records)")
     r.add_argument("--bench-record", default=None,
                    help="append one summary record (policy, episodes, wall_s, env_steps_per_s, gpu_mem_gb) here")
+    r.add_argument("--time-budget", type=float, default=None, metavar="S",
+                   help="start no new batch after S seconds; the same command again resumes (device calls)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     return p.parse_args(argv)
 
@@ -268,7 +270,7 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
                               devices=a.devices, render_size=result_config["render_size"], modes=g["modes"],
                               record=max(a.video, 1 if a.rerun else 0),
                               video_dir=store.root / "videos" if a.video else None, rerun=rr,
-                              show_progress=not a.quiet)
+                              show_progress=not a.quiet, time_budget=a.time_budget)
     extra = {"policy": a.policy, "seed": a.seed, "config_hash": grid.config_hash(result_config),
              "device": config["device"], "git_commit": config["git_commit"], "date": config["date"]}
     out = engine.run(cfg, factory, store, extra, runtimes)
@@ -289,7 +291,9 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
                "env_steps_per_s": stats["env_steps"] / stats["rollout_s"] if stats["rollout_s"] else None,
                "total_wall_s": wall, "gpu_mem_gb": _gpu_mem_gb(),
                # over every finished cell, this invocation's and earlier (resumed) ones: rollout time, episode steps
-               "grid_rollout_s": sum(r["wall_s"] for r in records), "grid_env_steps": sum(r["env_steps"] for r in records), "tables": {k: str(v) for k, v in paths.items()},
+               "grid_rollout_s": sum(r["wall_s"] for r in records), "grid_env_steps": sum(r["env_steps"] for r in records),
+               "grid_compile_s": sum(r["compile_s"] for r in records), "grid_cells": len(g["cells"]),
+               "tables": {k: str(v) for k, v in paths.items()},
                **{k: config[k] for k in ("command", "git_commit", "device", "date")}}
     _write_json(store.root / "summary.json", summary)
     if a.out:
@@ -351,7 +355,8 @@ def append_records(path: Path, records: list[dict], summary: dict, max_steps: in
 def append_bench(path: Path, summary: dict, g: dict) -> None:
     """One record per eval run (bench/results/eval_grid.jsonl)."""
     keys = ("policy", "episodes", "success_rate", "cells", "env_steps", "env_steps_per_s", "gpu_mem_gb",
-            "compile_s", "rollout_s", "sim_steps", "cells_skipped", "grid_rollout_s", "grid_env_steps", "device",
+            "compile_s", "rollout_s", "sim_steps", "cells_skipped", "stopped_early", "grid_cells", "grid_rollout_s",
+            "grid_compile_s", "grid_env_steps", "device",
             "git_commit", "date", "command")
     rec = {**{k: summary[k] for k in keys}, "wall_s": summary["total_wall_s"], "suites": g["suites"],
            "axes": g["axes"], "levels": g["levels"], "episodes_per_cell": g["episodes_per_cell"],

@@ -42,6 +42,7 @@ class EngineConfig:
     video_dir: Path | None = None
     rerun: Any = None                    # an open rerun recording stream, or None
     show_progress: bool = True
+    time_budget: float | None = None     # seconds: start no new batch after this (the run stays resumable)
 
 
 def cell_key(seed: int, cell: grid_lib.Cell) -> jax.Array:
@@ -167,7 +168,11 @@ def run(cfg: EngineConfig, policy_factory: PolicyFactory, store: grid_lib.Result
     stats = {"batches_run": len(todo), "batches_total": len(batches), "cells_skipped": len(done),
              "compile_s": 0.0, "rollout_s": 0.0, "env_steps": 0, "sim_steps": 0}
     bar = Progress(len(todo), desc="eval batches", unit="batch") if cfg.show_progress and todo else None
+    stats["stopped_early"] = False
     for b in todo:
+        if cfg.time_budget is not None and time.perf_counter() - t_start > cfg.time_budget:
+            stats["stopped_early"] = True   # the remaining batches run when the same command is given again
+            break
         key = (b.suite, b.scene_tasks)
         rt = runtimes.get(key)
         if rt is None:
@@ -219,7 +224,7 @@ def run(cfg: EngineConfig, policy_factory: PolicyFactory, store: grid_lib.Result
             tm["env_steps"] += int(steps[w])
             if b.index not in tm["batches"]:
                 tm["batches"].append(b.index)
-                tm["compile_s"] += t1 - t0
+                tm["compile_s"] += (t1 - t0) / len(b.cells)   # apportioned: sums to the run's compile time
         if trace is not None and rec:
             _write_recordings(cfg, rt, b, cells, rec, local, n_local, jax.tree.map(np.asarray, trace), instructions)
         for ci in b.cells:
