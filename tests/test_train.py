@@ -207,3 +207,19 @@ def test_session_pause_and_resume_equals_one_run(demo_dir, tmp_path):
     pa, _, _ = checkpoint.load(tmp_path / "one" / "final")
     pb, _, mb = checkpoint.load(tmp_path / "two" / "final")
     assert _leaves_equal(pa, pb) and mb["train_seconds"] > 0
+
+
+def test_cli_stage_a_then_stage_b_from_init(demo_dir, tmp_path):
+    a = train.main(["--substrate", "effvla", "--scale", "tiny", "--stage", "A", "--data", str(demo_dir),
+                    "--out", str(tmp_path / "A"), "--batch", "2", "--steps", "2", "--quiet"])
+    pa, cfg, ma = checkpoint.load(a["final"])
+    p0 = policy.create(jax.random.PRNGKey(0), cfg)                  # the run's init (seed 0)
+    assert _leaves_equal(p0["vision"], pa["vision"]) and _leaves_equal(p0["language"], pa["language"])
+    assert not _leaves_equal(p0["head"], pa["head"]) and ma["train"]["stage"] == "A"
+    b = train.main(["--substrate", "effvla", "--scale", "tiny", "--stage", "B", "--data", str(demo_dir),
+                    "--out", str(tmp_path / "B"), "--batch", "2", "--steps", "1", "--quiet", "--init", a["final"]])
+    pb, _, mb = checkpoint.load(b["final"])
+    assert not _leaves_equal(pa["language"], pb["language"]) and mb["train"]["init"] == a["final"]
+    with pytest.raises(SystemExit, match="not 'oft'"):
+        train.main(["--substrate", "oft", "--scale", "tiny", "--data", str(demo_dir), "--out", str(tmp_path / "C"),
+                    "--init", a["final"]])
