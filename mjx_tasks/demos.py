@@ -339,7 +339,9 @@ def generate(suite: str, tasks: list[int], episodes: int, writer: ShardWriter, *
         spec = expert.expert_policy(env)
         horizon = env.horizon if max_steps is None else min(max_steps, env.horizon)
         blocks = math.ceil(horizon / K)
-        reset = jax.jit(lambda k, t, i: benv.reset(k, t, i, render=False))
+        # Rendered at reset too, so the state entering the block function always carries images (one
+        # compilation of it, not two).
+        reset = jax.jit(lambda k, t, i: benv.reset(k, t, i, render=True))
         init = jax.jit(lambda s: spec.init(dict(s.obs)))
         run = make_block_fn(benv, spec, K)
         tids = [writer.task_index(suite, t, env.instructions[p]) for p, t in enumerate(group)]
