@@ -50,11 +50,13 @@ for part in "$@"; do
       s=${part#train:}; s=${s%:resume}
       python train.py --out "$WORK/runs/${s}_sim" --resume --session-minutes 9 --quiet
       tail -n 2 "$WORK/runs/${s}_sim/log.jsonl"; cp "$WORK/runs/${s}_sim/log.jsonl" "$RESULTS/train_log_${s}_sim.jsonl" ;;
-    # eval:SUBSTRATE:SUITE: 500 unperturbed episodes (10 tasks x 50 init states) of the trained checkpoint.
+    # eval:SUBSTRATE:SUITE: 500 unperturbed episodes (10 tasks x 50 init states) of the trained checkpoint;
+    # the record is appended when the summary holds all 500 (check "episodes" in its output line).
     eval:*)
       spec=${part#eval:}; s=${spec%%:*}; suite=${spec#*:}
       ck="$WORK/runs/${s}_sim/final"
-      python eval.py --policy "ckpt:$ck" --grid libero --suite "$suite" --episodes 50 --quiet \
+      # Resumable: if it stops at --time-budget, run the same part again (finished cells are skipped).
+      python eval.py --policy "ckpt:$ck" --grid libero --suite "$suite" --episodes 50 --quiet --time-budget 500 \
         --name "train_${s}_sim_${suite}" --out "$WORK/eval_${s}_${suite}.json"
       python train.py record-success --ckpt "$ck" --summary "$WORK/eval_${s}_${suite}.json" --suite "$suite" \
         --out "$RESULTS/policy_success.jsonl" ;;
