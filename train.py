@@ -458,9 +458,15 @@ def record_success(argv: list[str]) -> dict:
     p.add_argument("--summary", required=True, help="eval.py --out JSON of one suite")
     p.add_argument("--suite", required=True)
     p.add_argument("--out", default="bench/results/policy_success.jsonl")
+    p.add_argument("--expect-episodes", type=int, default=None,
+                   help="append nothing while the (resumable) eval holds fewer episodes than this")
     a = p.parse_args(argv)
     _, cfg, meta = checkpoint.load(a.ckpt)
     summ = json.loads(Path(a.summary).read_text())
+    if a.expect_episodes and summ["episodes"] < a.expect_episodes:
+        print(f"[record-success] {a.summary}: {summ['episodes']} of {a.expect_episodes} episodes so far; "
+              "run the eval again to finish it (nothing recorded)", file=sys.stderr)
+        return {}
     rec = {"substrate": cfg.substrate, "scale": cfg.scale, "suite": a.suite, "episodes": summ["episodes"],
            "success_rate": summ["success_rate"], "se": summ.get("se"),
            "train_minutes": meta.get("train_minutes"), "train_steps": meta.get("step"),

@@ -59,7 +59,7 @@ for part in "$@"; do
       python eval.py --policy "ckpt:$ck" --grid libero --suite "$suite" --episodes 50 --quiet --time-budget 500 \
         --name "train_${s}_sim_${suite}" --out "$WORK/eval_${s}_${suite}.json"
       python train.py record-success --ckpt "$ck" --summary "$WORK/eval_${s}_${suite}.json" --suite "$suite" \
-        --out "$RESULTS/policy_success.jsonl" ;;
+        --expect-episodes 500 --out "$RESULTS/policy_success.jsonl" ;;
     *) echo "unknown part $part" >&2; exit 2 ;;
   esac
 done
