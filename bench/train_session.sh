@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # GPU parts of issue 7 (training), each sized for one device call (<= 10 min); run them back to back on
 # one warm machine (demos and runs live under $WORK, which survives only while the machine stays warm):
-#   bash bench/train_session.sh bench:sim bench:lll
-#   bash bench/train_session.sh demos:libero_spatial demos:libero_object:0-4 demos:libero_object:5-9
+#   bash bench/train_session.sh bench:sim          (also bench:sim:others, bench:lll, bench:lll:big, bench:lll:A)
+#   bash bench/train_session.sh demos:libero_spatial    (then demos:libero_object:0-3, :4-6, :7-9 one per call)
 #   bash bench/train_session.sh train:effvla            # then train:effvla:resume (the 10-min budget
 #   bash bench/train_session.sh train:effvla:resume     #  spans both calls), eval:effvla:libero_spatial ...
 # Needs the payload install of ../shared/device/README.md (PYTHONPATH=/tmp/site:$PWD) for everything but
@@ -18,21 +18,24 @@ demo_dirs() { ls -d "$WORK"/demos/*/ 2>/dev/null | sed 's:/$::' | paste -sd, -; 
 for part in "$@"; do
   echo "=== $(date +%T) $part"
   case "$part" in
-    # Throughput + MFU at the sim scale, every substrate, and the batch sweep of EffVLA / OFT-TF.
+    # Throughput + MFU at the sim scale: the batch sweep of EffVLA / OFT-TF (~5 min), then the other six (~5 min).
     bench:sim)
       python train.py bench --substrate effvla --scale sim --batches 64,128,256 --record "$RESULTS/train.jsonl"
-      python train.py bench --substrate oft_tf --scale sim --batches 64,128,256 --record "$RESULTS/train.jsonl"
+      python train.py bench --substrate oft_tf --scale sim --batches 64,128,256 --record "$RESULTS/train.jsonl" ;;
+    bench:sim:others)
       for s in fast oft oft_tf_r4 effvla_r4 pi0 pi0_vlminit; do
         python train.py bench --substrate $s --scale sim --batches 64 --steps 5 --record "$RESULTS/train.jsonl"
       done ;;
-    # EffVLA l/l/l full fine-tuning (stage B) on one card: which batch fits, and stage A for contrast.
+    # EffVLA l/l/l full fine-tuning (stage B) on one card: which batch fits (OOM is recorded as fits=false);
+    # stage A (V, L frozen) for contrast. One l/l/l compile is ~1-2 min: at most 3 sizes per call.
     bench:lll)
-      python train.py bench --substrate effvla --scale l/l/l --scan-layers --batches 1,2,4,8 --steps 5 \
-        --record "$RESULTS/train.jsonl"
-      python train.py bench --substrate effvla --scale l/l/l --scan-layers --stage A --batches 8,32 --steps 5 \
+      python train.py bench --substrate effvla --scale l/l/l --scan-layers --batches 1,2,4 --steps 5 \
         --record "$RESULTS/train.jsonl" ;;
     bench:lll:big)
-      python train.py bench --substrate effvla --scale l/l/l --scan-layers --batches 16 --steps 5 \
+      python train.py bench --substrate effvla --scale l/l/l --scan-layers --batches 8,16 --steps 5 \
+        --record "$RESULTS/train.jsonl" ;;
+    bench:lll:A)
+      python train.py bench --substrate effvla --scale l/l/l --scan-layers --stage A --batches 8,32 --steps 5 \
         --record "$RESULTS/train.jsonl" ;;
     # Demos: demos:SUITE[:TASKS] -> $WORK/demos/SUITE[_TASKS] (50 init states per task, images every 2 steps).
     demos:*)
