@@ -230,7 +230,9 @@ def batch_program(benv: BatchedEnv, policy: PolicySpec, max_steps: int,
     def run(params, key, tasks, init_index, perturbation, extra):
         pol = dataclasses.replace(policy, params=params)
         k_reset, k_run = jax.random.split(key)
-        state = benv.reset(k_reset, tasks, init_index, render=bool(record), perturbation=perturbation)
+        # Images in the state from the start whenever anything renders (the scan carry keeps one structure).
+        state = benv.reset(k_reset, tasks, init_index, render=bool(record) or policy.needs_images,
+                           perturbation=perturbation)
         pstate = None if pol.init is None else pol.init(policy_obs(benv, pol, state, extra)[1])
 
         def one(carry, k):
