@@ -1,5 +1,6 @@
 """The eval engine on the simulator (CPU, 2 worlds, 8 steps): resume == uninterrupted (the resumed cell
-is re-run with the same seed and must come out identical), a numpy policy through the host callback, video and rerun files readable."""
+is re-run with the same seed and must come out identical), a numpy policy through the host callback,
+video and rerun files readable."""
 from __future__ import annotations
 
 import json
