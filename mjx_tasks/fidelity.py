@@ -13,7 +13,15 @@ object's position, the contact of every goal atom that has a contact term, each 
 Fixture poses are drawn by the reference at every reset; the scene cache holds those of a seed-0 reset
 (mjx_tasks/export.py), and the replay checks that the reference drew the same ones (or copies ours in).
 
-    python eval.py fidelity --suite libero_spatial --task 0 --init 0 --steps 60
+Two ways to run it:
+  - one shot, on CPU (MJX one world stepped from the host, then the replays):
+        python eval.py fidelity --suite libero_spatial --task 0 --init 0 --steps 60 [--source expert]
+  - split, because the GPU machine has no LIBERO: `record` runs the expert batched in MJX, one batch per
+    scene, and writes an .npz (mjx_tasks.fidelity_record); `replay` (CPU, LIBERO installed) replays each
+    recorded episode and appends one record per episode; `report` prints the headline numbers:
+        python eval.py fidelity record --suite libero_goal --tasks 0-9 --init 0 --out runs/fidelity/goal.npz
+        python eval.py fidelity replay runs/fidelity/*.npz --out bench/results/fidelity.jsonl
+        python eval.py fidelity report bench/results/fidelity.jsonl --source expert
 """
 from __future__ import annotations
 
@@ -533,14 +541,21 @@ def replay_against(ours: Ours, init_index: int, flat: np.ndarray, actions: np.nd
         raw = raw_model(ours.scene_id)
         if raw is not None:  # the unedited scene: separates our scene edits from our controller
             traces["cpu_raw"] = run_cpu(raw, ours.robot, spec, objects, flat, actions, sim="cpu_raw")
+        # The sensitivity floor: the same float64 replay from the init state rounded to float32, as MJX
+        # loads it. Contact-rich episodes amplify a 1e-8 m change into mm; MJX errors of that size are not
+        # attributable to MJX-warp's physics.
+        traces["cpu_f32"] = run_cpu(ours.model, ours.robot, spec, objects, flat.astype(np.float32).astype(np.float64),
+                                    actions, sim="cpu_f32")
     if ref is not None:
         expected = body_pose_with_fixtures(ours.model, spec.get("fixture_poses", {}))
         traces["reference"] = ref.run(spec, objects, ours.robot["eef_site"], flat if ref_state is None else ref_state,
                                       actions, expected)
     if len(traces) < 2:
         raise ValueError("nothing to compare the MJX run with: enable the CPU or the reference replay")
-    # mjx-cpu: MJX-warp physics; cpu-cpu_raw: our scene edits; cpu_raw-reference: our controller.
-    pairs = [("mjx", "reference"), ("cpu", "reference"), ("cpu_raw", "reference"), ("mjx", "cpu"), ("cpu", "cpu_raw")]
+    # mjx-cpu: MJX-warp physics; cpu-cpu_raw: our scene edits; cpu_raw-reference: our controller;
+    # cpu_f32-cpu: how far float32 rounding of the init state alone carries the same replay.
+    pairs = [("mjx", "reference"), ("cpu", "reference"), ("cpu_raw", "reference"), ("mjx", "cpu"), ("cpu", "cpu_raw"),
+             ("cpu_f32", "cpu")]
     comps = {f"{x}-{y}": compare(traces[x], traces[y], objects, eef_tol, obj_tol)
              for x, y in pairs if x in traces and y in traces}
     out: dict[str, Any] = {"suite": ours.suite, "task": ours.task, "init_index": int(init_index),
@@ -617,7 +632,9 @@ def replay_recordings(files: Sequence[str | Path], out: str | Path, *, cpu: bool
                 rec = to_record(res, argv)
                 rec.update(device=ep.meta.get("device", "unknown"), replay_device="cpu (" + _device() + ")",
                            date=ep.meta.get("date", rec["date"]), replay_date=rec["date"],
-                           git_commit=header.get("git_commit", "unknown"), replay_git_commit=rec["git_commit"],
+                           # The GPU machine's copy of the tree may have no .git: then the replay's commit.
+                           git_commit=header.get("git_commit") if header.get("git_commit", "unknown") != "unknown"
+                           else rec["git_commit"], replay_git_commit=rec["git_commit"],
                            command=header.get("command", ""), replay_command=rec["command"],
                            mjx_batch={k: ep.meta.get(k) for k in ("batch_worlds", "batch_wall_s",
                                                                   "batch_first_block_s", "steps_cap", "after_success")},
@@ -650,7 +667,17 @@ def summarize(records: Sequence[dict]) -> dict[str, Any]:
                 "success", [False, False])[1] for r in records])),
             "mjx_success_rate": float(np.mean([r["comparisons"][next(iter(r["comparisons"]))]["success"][0]
                                                for r in records])),
-            "by_suite": by_suite}
+            "by_suite": by_suite,
+            # Context for the MJX numbers: the same statistic for other pairs, where the records have them.
+            "pairs_obj_err_end_median_m": {p: float(np.median(v)) for p, v in _pair_values(records, "obj_err_end_m").items()}}
+
+
+def _pair_values(records: Sequence[dict], key: str) -> dict[str, list[float]]:
+    out: dict[str, list[float]] = {}
+    for r in records:
+        for p, c in r["comparisons"].items():
+            out.setdefault(p, []).append(c[key])
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -791,6 +818,8 @@ def format_summary(s: dict[str, Any]) -> str:
         lines.append(f"{name:<16}{r['episodes']:>9}{r['success_agree']:>15.0%}{1000 * r['obj_err_end_median_m']:>13.2f} mm"
                      f"{1000 * r['obj_err_end_max_m']:>10.2f} mm")
     lines.append(f"success rate: MJX {s['mjx_success_rate']:.0%}, reference {s['reference_success_rate']:.0%}")
+    lines.append("median object error at the end, by pair: " + ", ".join(
+        f"{p} {1000 * v:.2f} mm" for p, v in s["pairs_obj_err_end_median_m"].items()))
     return "\n".join(lines)
 
 
@@ -893,7 +922,7 @@ def format_table(res: dict) -> str:
     lines.append("errors in mm; success = first success step of each run (- = none); diverge@ = first step where "
                  "eef/object/contact/atom tolerances are exceeded")
     lines.append("attribution: mjx-cpu = MJX-warp physics, cpu-cpu_raw = our scene edits, cpu_raw-reference = our "
-                 "controller")
+                 "controller; cpu_f32-cpu = sensitivity floor (init state rounded to float32, CPU replay)")
     if "predicates_agree_on_reference" in res:
         lines.append(f"our predicates vs LIBERO's on the reference state: {res['predicates_agree_on_reference']:.0%} "
                      f"of steps agree; fixtures copied into the reference: {res['fixtures_copied'] or 'none'}")

@@ -143,8 +143,12 @@ def block_runner(benv, policy, read, queries: int) -> Callable:
     return jax.jit(run)
 
 
+def _log(msg: str) -> None:
+    print(msg, flush=True)
+
+
 def record_scene(suite: str, jobs: Sequence[tuple[int, int]], *, steps: int | None = None, after_success: int = 5,
-                 source: str = "expert", seed: int = 0, log: Callable[[str], None] = print, env=None) -> list[Episode]:
+                 source: str = "expert", seed: int = 0, log: Callable[[str], None] = _log, env=None) -> list[Episode]:
     """Episodes (task, init index) of one scene in one batch of len(jobs) worlds (`env`: a LiberoEnv of
     len(jobs) worlds holding these tasks, to reuse one already built)."""
     from mjx_tasks import rollout
@@ -187,11 +191,16 @@ def record_scene(suite: str, jobs: Sequence[tuple[int, int]], *, steps: int | No
         rows.append(block)
         if t_first is None:
             t_first = time.perf_counter() - t0
+            log(f"[fidelity record] {suite}: first {per_block} steps of {n} world(s) after {t_first:.1f} s "
+                "(includes compilation)")
         ok = np.asarray(block["atoms"]).all(axis=-1)                     # [per_block, N]
         for w in np.flatnonzero((first < 0) & ok.any(axis=0)):
             first[w] = done_steps + 1 + int(np.argmax(ok[:, w]))
         done_steps += per_block
         ends = np.where(first >= 0, np.minimum(first + after_success, cap), cap)
+        if done_steps % (per_block * 8) == 0:
+            log(f"[fidelity record] {suite}: step {done_steps}/{cap}, {int((first >= 0).sum())}/{n} succeeded, "
+                f"{time.perf_counter() - t0:.0f} s")
     if np.asarray(state.metrics["overflow"]).any():
         bad_w = np.flatnonzero(np.asarray(state.metrics["overflow"]))
         raise RuntimeError(f"MJX-warp buffer overflow in world(s) {bad_w.tolist()}: raise EnvConfig.contacts_per_world")

@@ -46,7 +46,8 @@ def _spec(suite: str, task: int) -> dict:
 
 def test_step0_agrees_and_stays_close(result):
     comps = result["comparisons"]
-    assert set(comps) == {"mjx-reference", "cpu-reference", "cpu_raw-reference", "mjx-cpu", "cpu-cpu_raw"}
+    assert set(comps) == {"mjx-reference", "cpu-reference", "cpu_raw-reference", "mjx-cpu", "cpu-cpu_raw",
+                          "cpu_f32-cpu"}
     for c in comps.values():
         values = [v for k, v in c.items() if k.endswith("_m") and isinstance(v, float)]
         assert values and np.isfinite(values).all(), c["pair"]
