@@ -326,13 +326,17 @@ def twist(tb: Tables, r: dict, ps, ob: Obs, holds: jax.Array) -> Cmd:
     rot_err = G.rotation_error(Rg, ob.R)
     aligned = rot_err < ALIGNED
     f = jnp.zeros((), bool)
-    done = _joint_reached(r, ob) | holds
+    # Twist on past the atom's threshold (within 0.2 rad of the goal, 0.15 past it): a knob released just
+    # over the threshold is nudged back under it by the opening fingers.
+    done = _joint_reached(r, ob) | (holds & (r["jsign"] * (ob.qpos[r["jadr"]] - r["jgoal"]) >= -0.2))
     adv = [(near(hover, 0.012) & aligned & (t >= 2)) | (t >= 80),
            near(gpos, 0.006) | (_stalled(ps, ob) & (t > 4)) | (t >= 40),
            t >= CLOSE_STEPS, done, t >= RELEASE_STEPS, near(anchor + jnp.array([0.0, 0.0, 0.08]), 0.02) | (t >= 25)]
     fails = [f, f, f, (t >= 40) | ((t >= 2) & (ob.gap < EMPTY_GAP)), f, f]
     targets = [path_target(ob.eef, hover, rot_err), gpos, anchor, anchor, anchor, anchor + jnp.array([0.0, 0.0, 0.08])]
-    rots = [Rg, Rg, Rg, turn, held, held]
+    # Release and retreat command no rotation (the current one): the wrist lags the twist, and turning
+    # back to a latched orientation with the fin still between the fingers turns the knob back.
+    rots = [Rg, Rg, Rg, turn, ob.R, ob.R]
     grips = [OPEN, OPEN, CLOSE, CLOSE, OPEN, OPEN]
     vmax = [0.05, 0.025, 0.02, 0.02, 0.02, 0.04]
     return _cmd(phase, targets, rots, grips, vmax, adv, fails, Latch(cand, anchor, ps.offset, ps.height, held))
