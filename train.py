@@ -16,6 +16,8 @@ step_time_s, samples_per_s, mfu, ...), ckpt/step_XXXXXXX/ (effvla_jax.checkpoint
 optimiser state; the last --keep are kept), ckpt/LATEST (name of the newest), final/ (the end
 checkpoint, what `eval.py --policy ckpt:RUN/final` loads). `--resume` continues from ckpt/LATEST bit for
 bit: batches and RNG streams are functions of (seed, step) and the LR schedule is stored.
+`--eval-every N` evaluates the current params every N steps through eval.py in-process (unperturbed,
+--eval-suite, --eval-episodes per task) and logs eval_success_rate (each eval recompiles its rollout).
 With `--minutes M` the run measures its step time during warm-up, fixes the step count that fits the
 budget (the cosine schedule then ends at the budget) and stops at the budget in any case.
 """
@@ -96,6 +98,12 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--keep", type=int, default=3, help="step checkpoints kept")
     p.add_argument("--log-every", type=int, default=10)
     p.add_argument("--peak-tflops", type=float, default=None, help="per-device peak for MFU (default: by device)")
+    p.add_argument("--eval-every", type=int, default=None,
+                   help="every N steps, evaluate the newest checkpoint in-process (eval.py, unperturbed) and log "
+                        "its success rate to log.jsonl as eval_success_rate")
+    p.add_argument("--eval-suite", default="libero_spatial")
+    p.add_argument("--eval-episodes", type=int, default=5, help="episodes per task of the periodic eval")
+    p.add_argument("--eval-max-steps", type=int, default=None, help=argparse.SUPPRESS)  # tests: short episodes
     p.add_argument("--rerun", default=None, help="also log scalars to this .rrd file (rerun-sdk)")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--stop-at", type=int, default=None, help=argparse.SUPPRESS)   # tests: die after this step
@@ -335,6 +343,8 @@ def train(a: argparse.Namespace) -> dict:
             if step % a.ckpt_every == 0 and step < total:
                 run.save(step, params, cfg, {**meta_base, "step": step, "total_steps": total,
                                              "train_seconds": seconds()}, opt_state, a.keep)
+            if a.eval_every and step % a.eval_every == 0:
+                log_line(logf, quick_eval(a, run, step, params, cfg, {**meta_base, "step": step}))
     finally:
         logf.close()
         if bar:
@@ -346,6 +356,27 @@ def train(a: argparse.Namespace) -> dict:
     print(f"[train] done: step {step}, loss {last_m.get('loss')}; checkpoint {final}\n"
           f"        evaluate: python eval.py --policy ckpt:{final} --suite <suite>", file=sys.stderr)
     return {"step": step, "final": str(final), "last": last_m}
+
+
+def quick_eval(a: argparse.Namespace, run: Run, step: int, params, cfg, meta: dict) -> dict:
+    """Success rate of the current params through the eval engine (in-process, so it shares the
+    device with training); a failing eval is logged, never fatal to the run."""
+    path = checkpoint.save(run.out / "eval_ckpt", params, cfg, meta)
+    argv = ["--policy", f"ckpt:{path}", "--grid", "libero", "--suite", a.eval_suite, "--episodes",
+            str(a.eval_episodes), "--quiet", "--runs-dir", str(run.out / "evals"), "--name", f"step_{step:07d}"]
+    if a.eval_max_steps:
+        argv += ["--max-steps", str(a.eval_max_steps)]
+    t0 = time.perf_counter()
+    try:
+        import eval as eval_cli
+
+        summ = eval_cli.main(argv)
+        rec = {"step": step, "eval_suite": a.eval_suite, "eval_episodes": summ["episodes"],
+               "eval_success_rate": summ["success_rate"], "eval_s": time.perf_counter() - t0}
+    except Exception as e:  # noqa: BLE001 - the training run outlives a broken eval
+        rec = {"step": step, "eval_suite": a.eval_suite, "eval_error": f"{type(e).__name__}: {e}"[:500]}
+    print(f"\n[train] eval at step {step}: {rec}", file=sys.stderr)
+    return rec
 
 
 def flops_per_step(cfg, opt_cfg, mask, aug, a, params, opt_state, batch) -> float | None:
