@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The GPU measurements of a device session, in parts that each fit one device call (<= 10 min):
-#   bash bench/gpu_session.sh unpack env:4096 env:1024,256 eval latency:effvla latency:torch latency:all cache
+#   bash bench/gpu_session.sh unpack profile:4096 env:4096 expert:libero_spatial plus:libero_spatial latency:all cache
 # Results are appended as JSON lines under $RESULTS (default $OUT, else /tmp/results).
 # Needs the payload install of ../shared/device/README.md (PYTHONPATH=/tmp/site:$PWD) and the .carry packs.
 set -uo pipefail
@@ -14,7 +14,13 @@ for part in "$@"; do
     unpack) for p in .carry/*.tar.xz; do python -m mjx_tasks.carry unpack "$p"; done
             nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader ;;
     env:*) python bench/env_throughput.py --worlds "${part#env:}" --out "$RESULTS/env_throughput.jsonl" ;;
-    eval) python eval.py --policy zero --quiet --out "$RESULTS/eval_default.json" ;;
+    eval) python eval.py --grid libero --suites libero_spatial --policy zero --quiet --out "$RESULTS/eval_default.json" ;;
+    profile:*) python bench/env_profile.py --worlds "${part#profile:}" --out "$RESULTS/env_profile.jsonl" ;;
+    expert:*) python eval.py --grid libero --policy expert --suites "${part#expert:}" --quiet --runs-dir /tmp/runs \
+                --record "$RESULTS/expert.jsonl" --bench-record "$RESULTS/eval_grid.jsonl" --time-budget 420 ;;
+    plus:*) python eval.py --policy expert --suites "${part#plus:}" --axes all --levels 1-5 --episodes-per-cell 70 \
+              --quiet --runs-dir /tmp/runs --name plus-expert --bench-record "$RESULTS/eval_grid.jsonl" --time-budget 420
+            cp -r /tmp/runs/plus-expert "$RESULTS/" ;;
     latency:effvla) python eval.py latency --substrate effvla --scale l/l/l --dtype bf16 --prefix \
                       --out "$RESULTS/latency.jsonl" ;;
     latency:torch) python bench/latency_torch.py --out "$RESULTS/latency.jsonl" ;;
