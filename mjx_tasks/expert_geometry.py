@@ -140,14 +140,14 @@ class Grasp:
 
 def grasp_candidates(points: np.ndarray, grip: GripperGeometry, centre_xy: np.ndarray, *, floor_z: float | None = None,
                      step: float = 0.005, angles: int = 12, max_keep: int = 16, slack: float = 0.02,
-                     min_width: float = 0.004, max_width: float | None = None,
+                     min_width: float = 0.004, max_width: float | None = None, min_span: float = 0.005,
                      raises: tuple[float, ...] = (0.0, 0.005, 0.01, 0.015, 0.02, 0.03)) -> list[Grasp]:
     """Top-down grasps on a point cloud whose z axis points up (world-aligned axes, any origin).
 
     For each (xy, angle) the lowest eef height at which the open fingers and the palm clear the points
     (and the fingertips clear `floor_z`, default the cloud's bottom, by 5 mm) is found, then that height
     raised by each of `raises`. A height is valid when the pads' band holds `min_width`..`max_width` of
-    material spanning at least 5 mm vertically, and the closed fingers touch the object above the pads
+    material spanning at least `min_span` vertically, and the closed fingers touch the object above the pads
     nowhere (a slanted wall that meets a finger's body above its pad makes the grip twist the object
     out; the short fingertip below the pads may touch). Cost: distance of the grasp's closing centre to
     `centre_xy`, its asymmetry and width, and the raise. The cheapest and up to `max_keep - 1` others (at
@@ -206,7 +206,7 @@ def grasp_candidates(points: np.ndarray, grip: GripperGeometry, centre_xy: np.nd
             beyond_hi = (s > s_hi[:, None] + 0.003) & (s < s_hi[:, None] + g.finger_thick)
             beyond_lo = (s < s_lo[:, None] - 0.003) & (s > s_lo[:, None] - g.finger_thick)
             bumps = (column & (beyond_hi | beyond_lo)).sum(1)
-            ok = np.isfinite(width) & (width >= min_width) & (width <= max_width) & (z_span >= 0.005) & (bumps == 0)
+            ok = np.isfinite(width) & (width >= min_width) & (width <= max_width) & (z_span >= min_span) & (bumps == 0)
             for k in np.flatnonzero(ok):
                 i = live[k]
                 mid = 0.5 * (s_hi[k] + s_lo[k])

@@ -129,7 +129,7 @@ def grasp_cache_dir() -> Path:
     return paths.cache_root() / "expert_grasps"
 
 
-def cached_grasps(points: np.ndarray, grip: geo.GripperGeometry, centre_xy: np.ndarray
+def cached_grasps(points: np.ndarray, grip: geo.GripperGeometry, centre_xy: np.ndarray, min_span: float = 0.005
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """geo.grasp_candidates as arrays (positions [K, 3], axes [K, 3], costs [K]), memoised on disk: the
     search takes seconds per object and every env build of a scene repeats it. The key hashes the exact
@@ -137,11 +137,13 @@ def cached_grasps(points: np.ndarray, grip: geo.GripperGeometry, centre_xy: np.n
     h = hashlib.sha1(f"v{GRASP_VERSION}".encode())
     for arr in (points, centre_xy, *(np.atleast_1d(getattr(grip, f.name)) for f in fields(grip))):
         h.update(np.ascontiguousarray(arr, np.float64).tobytes())
+    if min_span != 0.005:  # the default stays out of the key: entries cached before it existed stay valid
+        h.update(np.float64(min_span).tobytes())
     path = grasp_cache_dir() / f"{h.hexdigest()}.npz"
     if path.exists():
         with np.load(path) as z:
             return z["pos"], z["axis"], z["cost"]
-    cands = geo.grasp_candidates(points, grip, centre_xy)
+    cands = geo.grasp_candidates(points, grip, centre_xy, min_span=min_span)
     pos = np.array([c.pos for c in cands]).reshape(-1, 3)
     axis = np.array([c.axis for c in cands]).reshape(-1, 3)
     cost = np.array([c.cost for c in cands], np.float64)
@@ -155,6 +157,23 @@ def cached_grasps(points: np.ndarray, grip: geo.GripperGeometry, centre_xy: np.n
     return pos, axis, cost
 
 
+# A flat dish wider than the open hand (a plate: lower than FLAT, radius over DISH_RADIUS half openings)
+# offers the pads only its rim's lip, 2 mm tall: searched with LIP_SPAN, and each grasp moved LIP_INSET
+# toward the dish's centre and LIP_DROP down. The inner pad closes onto the sloped rim and rides up it;
+# centred a little inside the lip, the outer pad meets the lip's edge first and pins it, and lower, the
+# pads overlap all of the lip (the search keeps the fingertips 4 mm over the dish floor; the descent
+# stops on it anyway). CPU trials on the LIBERO plate: 12/12 episodes (init states 0-11), 2/6 without
+# the drop, 0/3 with the default search (tangential pinches of the lip's outer edge, which slip).
+FLAT, DISH_RADIUS, LIP_SPAN, LIP_INSET, LIP_DROP = 0.025, 1.5, 0.0015, 0.005, 0.004
+
+
+def _lip_grasps(pos: np.ndarray, axis: np.ndarray, centre_xy: np.ndarray) -> np.ndarray:
+    """Grasp positions [K, 3] moved LIP_INSET along their (horizontal) finger axes toward `centre_xy`
+    and LIP_DROP down."""
+    toward = np.sign(np.einsum("kj,kj->k", centre_xy - pos[:, :2], axis[:, :2]))[:, None]
+    return pos + LIP_INSET * toward * axis - np.array([0.0, 0.0, LIP_DROP])
+
+
 def body_grasps(m, d, body: int, grip, centre_local: np.ndarray, cache: dict) -> dict[str, Any]:
     """Grasp candidates of a body (eef positions and finger axes in its own frame) and its upright extent
     (bottom / top / horizontal radius around its origin), cached per body and tilt."""
@@ -165,7 +184,12 @@ def body_grasps(m, d, body: int, grip, centre_local: np.ndarray, cache: dict) ->
         geoms = geo.subtree_geoms(m, body)
         pts = geo.voxel_downsample(geo.box_points(m, d, geoms))
         up_pts = ((pts - d.xpos[body]) @ R) @ F          # body frame, then upright-frame coordinates
-        pos, axis, cost = cached_grasps(up_pts, grip, (F.T @ centre_local)[:2])
+        centre_xy = (F.T @ centre_local)[:2]
+        dish = np.ptp(up_pts[:, 2]) < FLAT and \
+            np.linalg.norm(up_pts[:, :2] - centre_xy, axis=1).max() > DISH_RADIUS * grip.half_open
+        pos, axis, cost = cached_grasps(up_pts, grip, centre_xy, LIP_SPAN if dish else 0.005)
+        if dish and len(cost):
+            pos = _lip_grasps(pos, axis, centre_xy)
         if not len(cost):
             name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, body)
             raise ValueError(f"no top-down grasp found for {name}")

@@ -124,6 +124,22 @@ def test_drawer_prerequisite_is_a_joint_test():
     assert int(nxt.sub) == 1, "drawer already open: go straight to the pick"
 
 
+
+def test_plate_grasps_pinch_the_rim_lip_radially():
+    """A plate is too flat for the default search's 5 mm pad span: its grasps straddle the rim's lip with
+    the fingers along the radius, a few mm inside the lip (expert_plan.LIP_*), not tangential pinches."""
+    ex = cpu_expert("libero_goal", 5)   # push the plate to the front of the stove
+    ok = ex.plan.cand_ok[0, 0]
+    pos, axis = ex.plan.cand_pos[0, 0][ok], ex.plan.cand_axis[0, 0][ok]
+    assert len(pos) >= 4
+    r = np.linalg.norm(pos[:, :2], axis=1)
+    radial = np.abs(np.einsum("kj,kj->k", axis[:, :2], pos[:, :2] / r[:, None]))
+    # The lip's outer edge is 6.7 cm from the plate's centre.
+    assert np.median(radial) > 0.85, f"finger axes vs radius: {radial.round(2).tolist()}"
+    assert np.median(r) < 0.062, f"grasp radii (m): {r.round(3).tolist()}"
+    inset = P._lip_grasps(np.array([[0.06, 0.0, 0.02]]), np.array([[-1.0, 0.0, 0.0]]), np.zeros(2))
+    np.testing.assert_allclose(inset, [[0.06 - P.LIP_INSET, 0.0, 0.02 - P.LIP_DROP]], atol=1e-9)
+
 # ---- (b) short closed-loop rollouts reach the object -----------------------------------------------------
 
 def _world_grasp(ex: CpuExpert, ps, sub: int) -> np.ndarray:
