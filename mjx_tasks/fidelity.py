@@ -22,6 +22,10 @@ Two ways to run it:
         python eval.py fidelity record --suite libero_goal --tasks 0-9 --init 0 --out runs/fidelity/goal.npz
         python eval.py fidelity replay runs/fidelity/*.npz --out bench/results/fidelity.jsonl
         python eval.py fidelity report bench/results/fidelity.jsonl --source expert
+`replay --jitter N` adds N CPU replays per episode from the init state with the free objects' x, y moved
+by ~10 um (mjx_tasks.fidelity_floor): an episode whose jittered replays disagree on success is chaotic
+there, and an MJX outcome they reach is no evidence against MJX-warp's physics (`--tasks 4,5` picks
+episodes of a recording).
 """
 from __future__ import annotations
 
@@ -44,7 +48,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from mjx_tasks import paths, predicates
+from mjx_tasks import fidelity_floor, paths, predicates
 from mjx_tasks.fidelity_record import Episode, free_bodies
 from mjx_tasks.suites import SETTLE_ACTION, SETTLE_STEPS, get_suite, parse_tasks
 
@@ -527,11 +531,13 @@ class Ours:
 
 def replay_against(ours: Ours, init_index: int, flat: np.ndarray, actions: np.ndarray, mjx_trace: Trace,
                    ref: ReferenceRunner | None, *, cpu: bool = True, ref_state: np.ndarray | None = None,
-                   check_init: bool = True, eef_tol: float = EEF_TOL_M, obj_tol: float = OBJ_TOL_M
-                   ) -> dict[str, Any]:
+                   check_init: bool = True, eef_tol: float = EEF_TOL_M, obj_tol: float = OBJ_TOL_M,
+                   jitter: int = 0, jitter_sigma: float = fidelity_floor.JITTER_SIGMA_M) -> dict[str, Any]:
     """Replay the MJX run's actions open loop in the reference and in CpuOSCEnv (edited and raw scene) and
     compare every pair. `ref_state` replaces the reference's start state (to check that a wrong replay is
-    caught); `check_init`: the reference's own init state must equal `flat`."""
+    caught); `check_init`: the reference's own init state must equal `flat`. `jitter` > 0 (with `cpu`):
+    that many more CPU replays from the init state with the free objects' x, y moved by N(0,
+    `jitter_sigma`), summarized in out["jitter"] (mjx_tasks.fidelity_floor)."""
     spec, objects = ours.spec, ours.objects
     if ref is not None and check_init and not np.array_equal(ref.init_states[init_index], flat):
         raise ValueError(f"init state {init_index} of the cache differs from LIBERO's: re-export the task")
@@ -546,6 +552,11 @@ def replay_against(ours: Ours, init_index: int, flat: np.ndarray, actions: np.nd
         # attributable to MJX-warp's physics.
         traces["cpu_f32"] = run_cpu(ours.model, ours.robot, spec, objects, flat.astype(np.float32).astype(np.float64),
                                     actions, sim="cpu_f32")
+    floor = None
+    if cpu and jitter > 0:
+        floor = fidelity_floor.jitter_floor(
+            lambda f: run_cpu(ours.model, ours.robot, spec, objects, f, actions, sim="cpu_jitter"), ours.model,
+            flat, traces["cpu"], mjx_trace, jitter, jitter_sigma)
     if ref is not None:
         expected = body_pose_with_fixtures(ours.model, spec.get("fixture_poses", {}))
         traces["reference"] = ref.run(spec, objects, ours.robot["eef_site"], flat if ref_state is None else ref_state,
@@ -573,6 +584,8 @@ def replay_against(ours: Ours, init_index: int, flat: np.ndarray, actions: np.nd
     out.update({k: headline[k] for k in ("success_agree", "eef_err_max_m", "obj_err_end_m", "obj_err_end_median_m",
                                          "obj_err_end_per_object_m", "first_divergence_step")})
     out["reference_sim"] = "reference" if "mjx-reference" in comps else "cpu"
+    if floor is not None:
+        out["jitter"] = floor
     out["traces"], out["actions"] = traces, actions  # dropped from JSON records; kept for callers
     return out
 
@@ -607,9 +620,11 @@ def recorded_trace(ep: Episode, ours: Ours) -> Trace:
 
 def replay_recordings(files: Sequence[str | Path], out: str | Path, *, cpu: bool = True, reference: bool = True,
                       argv: Sequence[str] = (), eef_tol: float = EEF_TOL_M, obj_tol: float = OBJ_TOL_M,
-                      log: Callable[[str], None] = print) -> list[dict]:
+                      log: Callable[[str], None] = print, jitter: int = 0,
+                      only: Callable[[Episode], bool] | None = None) -> list[dict]:
     """Replay every episode of the recordings; one JSON line per episode is appended to `out` as it
-    finishes. A record's `device` is where MJX ran; `replay_device` where the replays ran."""
+    finishes. A record's `device` is where MJX ran; `replay_device` where the replays ran. `jitter`: see
+    replay_against; `only`: replay just the episodes it accepts."""
     from mjx_tasks import fidelity_record
 
     out = Path(out)
@@ -620,13 +635,16 @@ def replay_recordings(files: Sequence[str | Path], out: str | Path, *, cpu: bool
         for f in files:
             episodes, header = fidelity_record.load(f)
             for ep in episodes:
+                if only is not None and not only(ep):
+                    continue
                 ours = ours_for(ep.suite, ep.task, ep.scene)
                 if reference and (ref is None or (ref.suite, ref.task) != (ep.suite, ep.task)):
                     if ref is not None:
                         ref.close()
                     ref = ReferenceRunner(ep.suite, ep.task)
                 res = replay_against(ours, ep.init_index, ep.flat_state, ep.actions, recorded_trace(ep, ours),
-                                     ref if reference else None, cpu=cpu, eef_tol=eef_tol, obj_tol=obj_tol)
+                                     ref if reference else None, cpu=cpu, eef_tol=eef_tol, obj_tol=obj_tol,
+                                     jitter=jitter)
                 res["mjx_first_success_step"] = ep.first_success_step
                 log(format_table(res))
                 rec = to_record(res, argv)
@@ -667,7 +685,7 @@ def summarize(records: Sequence[dict]) -> dict[str, Any]:
                 "success", [False, False])[1] for r in records])),
             "mjx_success_rate": float(np.mean([r["comparisons"][next(iter(r["comparisons"]))]["success"][0]
                                                for r in records])),
-            "by_suite": by_suite,
+            "by_suite": by_suite, "jitter_floor": fidelity_floor.summarize_floor(list(records)),
             # Context for the MJX numbers: the same statistic for other pairs, where the records have them.
             "pairs_obj_err_end_median_m": {p: float(np.median(v)) for p, v in _pair_values(records, "obj_err_end_m").items()}}
 
@@ -786,12 +804,20 @@ def replay_main(argv: list[str]) -> list[dict]:
     p.add_argument("--no-reference", action="store_true", help="skip the LIBERO replay (MJX vs CpuOSCEnv only)")
     p.add_argument("--eef-tol", type=float, default=EEF_TOL_M)
     p.add_argument("--obj-tol", type=float, default=OBJ_TOL_M)
+    p.add_argument("--jitter", type=int, default=0, help="N more CPU replays per episode from the init state with "
+                   "the free objects' x, y moved by N(0, 10 um): tells chaotic episodes from systematic errors")
+    p.add_argument("--tasks", default=None, help="replay only these task indices of the recordings, e.g. '4,5'")
     a = p.parse_args(argv[1:])
+    if a.jitter < 0 or (a.jitter and a.no_cpu):
+        raise SystemExit("--jitter needs the CPU replays (no --no-cpu) and a count >= 0")
+    tasks = None if a.tasks is None else {int(t) for t in parse_tasks(a.tasks, dataclasses.replace(
+        get_suite("libero_spatial"), num_tasks=10 ** 6))}
     missing = [f for f in a.recordings if not Path(f).exists()]
     if missing:
         raise SystemExit(f"no such recording: {missing[0]}")
     recs = replay_recordings(a.recordings, a.out, cpu=not a.no_cpu, reference=not a.no_reference, argv=argv,
-                             eef_tol=a.eef_tol, obj_tol=a.obj_tol)
+                             eef_tol=a.eef_tol, obj_tol=a.obj_tol, jitter=a.jitter,
+                             only=None if tasks is None else (lambda ep: ep.task in tasks))
     print(format_summary(summarize(recs)))
     return recs
 
@@ -820,6 +846,11 @@ def format_summary(s: dict[str, Any]) -> str:
     lines.append(f"success rate: MJX {s['mjx_success_rate']:.0%}, reference {s['reference_success_rate']:.0%}")
     lines.append("median object error at the end, by pair: " + ", ".join(
         f"{p} {1000 * v:.2f} mm" for p, v in s["pairs_obj_err_end_median_m"].items()))
+    f = s.get("jitter_floor")
+    if f:
+        lines.append(f"jitter floor: {f['chaotic']}/{f['episodes']} episodes chaotic (jittered CPU replays disagree on "
+                     f"success); {f['success_disagree_within_floor']}/{f['success_disagree']} MJX-vs-reference "
+                     "success disagreements are reached by a jittered CPU replay")
     return "\n".join(lines)
 
 
@@ -923,6 +954,8 @@ def format_table(res: dict) -> str:
                  "eef/object/contact/atom tolerances are exceeded")
     lines.append("attribution: mjx-cpu = MJX-warp physics, cpu-cpu_raw = our scene edits, cpu_raw-reference = our "
                  "controller; cpu_f32-cpu = sensitivity floor (init state rounded to float32, CPU replay)")
+    if res.get("jitter"):
+        lines.append(fidelity_floor.format_floor(res["jitter"]))
     if "predicates_agree_on_reference" in res:
         lines.append(f"our predicates vs LIBERO's on the reference state: {res['predicates_agree_on_reference']:.0%} "
                      f"of steps agree; fixtures copied into the reference: {res['fixtures_copied'] or 'none'}")
