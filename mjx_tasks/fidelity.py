@@ -681,8 +681,10 @@ def summarize(records: Sequence[dict]) -> dict[str, Any]:
     return {"episodes": len(records), "success_agree": float(np.mean([r["success_agree"] for r in records])),
             "obj_err_end_median_m": float(np.median(end)), "obj_err_end_max_m": float(end.max()),
             "eef_err_max_median_m": float(np.median([r["eef_err_max_m"] for r in records])),
-            "reference_success_rate": float(np.mean([r["comparisons"].get("mjx-reference", {}).get(
-                "success", [False, False])[1] for r in records])),
+            # Over the records that replayed the reference (None where none did, e.g. --no-reference).
+            "reference_success_rate": (float(np.mean(ref_ok)) if (ref_ok := [
+                r["comparisons"]["mjx-reference"]["success"][1] for r in records
+                if "mjx-reference" in r["comparisons"]]) else None),
             "mjx_success_rate": float(np.mean([r["comparisons"][next(iter(r["comparisons"]))]["success"][0]
                                                for r in records])),
             "by_suite": by_suite, "jitter_floor": fidelity_floor.summarize_floor(list(records)),
@@ -843,7 +845,9 @@ def format_summary(s: dict[str, Any]) -> str:
     for name, r in rows:
         lines.append(f"{name:<16}{r['episodes']:>9}{r['success_agree']:>15.0%}{1000 * r['obj_err_end_median_m']:>13.2f} mm"
                      f"{1000 * r['obj_err_end_max_m']:>10.2f} mm")
-    lines.append(f"success rate: MJX {s['mjx_success_rate']:.0%}, reference {s['reference_success_rate']:.0%}")
+    ref = s["reference_success_rate"]
+    lines.append(f"success rate: MJX {s['mjx_success_rate']:.0%}, reference "
+                 f"{'- (not replayed)' if ref is None else f'{ref:.0%}'}")
     lines.append("median object error at the end, by pair: " + ", ".join(
         f"{p} {1000 * v:.2f} mm" for p, v in s["pairs_obj_err_end_median_m"].items()))
     f = s.get("jitter_floor")
