@@ -853,8 +853,8 @@ def format_summary(s: dict[str, Any]) -> str:
     f = s.get("jitter_floor")
     if f:
         lines.append(f"jitter floor: {f['chaotic']}/{f['episodes']} episodes chaotic (jittered CPU replays disagree on "
-                     f"success); {f['success_disagree_within_floor']}/{f['success_disagree']} MJX-vs-reference "
-                     "success disagreements are reached by a jittered CPU replay")
+                     f"success); {f['success_disagree_within_floor']}/{f['success_disagree']} success disagreements of "
+                     "MJX (with the reference, or the CPU replay without it) are reached by a jittered CPU replay")
     return "\n".join(lines)
 
 
