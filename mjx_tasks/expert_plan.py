@@ -58,6 +58,7 @@ class ExpertPlan:
     target_id: np.ndarray     # [T, S]
     target_excl: np.ndarray   # [T, S, B] boxes of the target object itself (on_object: not an obstacle)
     target_top: np.ndarray    # [T, S] how far above the target point a supporting surface may be
+    target_half: np.ndarray   # [T, S, 3] a target region's world half extents (0 for an object)
     jadr: np.ndarray          # [T, S] joint to move (PULL/PUSH/TWIST/DOOR)
     jsign: np.ndarray         # [T, S] +1: the goal needs q to increase
     jgoal: np.ndarray         # [T, S] q to drive the joint to
@@ -205,17 +206,19 @@ def _pick_row(m, d, grip, atom_index, atom, box_index, cache) -> dict[str, Any]:
     grasps = body_grasps(m, d, item, grip, m.body_ipos[item], cache)
     if atom["kind"] == "on_object":
         ttype, tid = TARGET_BODY, _id(m, mujoco.mjtObj.mjOBJ_BODY, atom["support"])
-        texcl, ttop = box_index(geo.subtree_geoms(m, tid)), 1.0
+        texcl, ttop, thalf = box_index(geo.subtree_geoms(m, tid)), 1.0, np.zeros(3)
     else:
         ttype, tid = TARGET_SITE, _id(m, mujoco.mjtObj.mjOBJ_SITE, atom["site"])
         texcl = box_index([])
         size = np.asarray(atom["size"], float)
+        thalf = np.abs(d.site_xmat[tid].reshape(3, 3) @ size)
         if atom["kind"] == "in_site":   # the region's own box (predicates.in_site)
             ttop = float(np.abs(d.site_xmat[tid].reshape(3, 3) @ size)[2])
         else:                           # on_site: up to 10 cm above the region (SiteObject.under)
             ttop = float(size[2] + 0.10)
     return _row(kind=PICK, check_atom=atom_index, body=item, excl=box_index(geoms), **grasps, target_type=ttype,
-                target_id=tid, target_excl=texcl, target_top=ttop)
+                target_id=tid, target_excl=texcl, target_top=ttop,
+                target_half=thalf)
 
 
 def _joint_goal(m: mujoco.MjModel, j: int, sign: int, thr: float, margin: float) -> float:
@@ -394,7 +397,7 @@ def _measure_open_gripper(m: mujoco.MjModel, d: mujoco.MjData, robot: dict, eef_
 _DEFAULTS = dict(kind=NONE, check_atom=-1, check_jadr=0, check_op=0, check_thr=0.0, prereq=False, body=0,
                  bottom=0.0, top=0.0, radius=0.0, target_type=TARGET_BODY, target_id=0, target_top=1.0, jadr=0, jsign=1,
                  jgoal=0.0)
-_VEC = ("point", "out_dir", "finger", "hinge_pos", "hinge_axis")
+_VEC = ("point", "out_dir", "finger", "hinge_pos", "hinge_axis", "target_half")
 
 
 def _pad(rows: list[list[dict]], boxes, box_size, eef_site, home, finger_qadr, grip) -> ExpertPlan:

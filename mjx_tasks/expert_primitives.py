@@ -46,7 +46,7 @@ EMPTY_GAP = 0.004      # finger qpos gap under which closed fingers hold no hand
 DOWN = jnp.array([0.0, 0.0, -1.0])
 ROW_KEYS = ("kind", "check_atom", "check_jadr", "check_op", "check_thr", "prereq", "body", "excl", "cand_pos",
             "cand_axis", "cand_cost", "cand_ok", "bottom", "top", "radius", "target_type", "target_id", "target_top",
-            "target_excl", "jadr", "jsign", "jgoal", "point", "out_dir", "finger", "hinge_pos", "hinge_axis")
+            "target_excl", "target_half", "jadr", "jsign", "jgoal", "point", "out_dir", "finger", "hinge_pos", "hinge_axis")
 
 
 class Tables(NamedTuple):
@@ -195,6 +195,23 @@ def _target_point(r: dict, ob: Obs) -> jax.Array:
     return jnp.where(r["target_type"] == P.TARGET_SITE, ob.site_xpos[r["target_id"]], ob.xpos[r["target_id"]])
 
 
+def _under_roof(r: dict, ob: Obs, target: jax.Array, ignore: jax.Array, n: int = 5) -> jax.Array:
+    """The place point moved within the target region (its origin 1 cm inside) so that the item's footprint
+    reaches least far under boxes above the region (the drawer above an open one: lowered there, the item
+    lands on it); the nearest such point, so a region with nothing above keeps its centre."""
+    g = jnp.linspace(-1.0, 1.0, n)
+    grid = jnp.stack(jnp.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    off = grid * jnp.maximum(r["target_half"][:2] - 0.01, 0.0)
+    xy = target[:2] + off
+    top = target[2] + r["target_top"]
+    bottom = ob.box_c[:, 2] - ob.box_half[:, 2]
+    roof = (bottom > top - 0.005) & (bottom < top + 0.3) & ~ignore
+    reach = ob.box_half[None, :, :2] + r["radius"] - jnp.abs(ob.box_c[None, :, :2] - xy[:, None, :])
+    under = jnp.where(roof[None], jnp.maximum(reach.min(-1), 0.0), 0.0).max(1)
+    best = jnp.argmin(under + 0.1 * jnp.linalg.norm(off, axis=1))
+    return jnp.concatenate([xy[best], target[2:]])
+
+
 def _hover(tb: Tables, grasp: jax.Array, top: jax.Array) -> jax.Array:
     """Above the grasp by HOVER, fingertips CLEAR above the object's top (low: a far reach stays feasible)."""
     z = jnp.maximum(grasp[2] + HOVER, top + CLEAR - tb.grip.tip)
@@ -214,7 +231,7 @@ def pick(tb: Tables, r: dict, ps, ob: Obs, holds: jax.Array) -> Cmd:
     hover = _hover(tb, gpos, xi[2] + r["top"])
     anchor = jnp.where(entry & ((phase == 2) | (phase == 3) | (phase == 6)), ob.eef, ps.anchor)
     offset = jnp.where(entry & ((phase == 3) | (phase == 4)), xi - ob.eef, ps.offset)
-    target = _target_point(r, ob)
+    target = _under_roof(r, ob, _target_point(r, ob), r["excl"])
     # Carry height: the object's bottom 4 cm above every box along the straight path, the palm 2 cm above
     # every box within the hand's reach of the eef's path.
     ignore = r["excl"]

@@ -140,6 +140,28 @@ def test_plate_grasps_pinch_the_rim_lip_radially():
     inset = P._lip_grasps(np.array([[0.06, 0.0, 0.02]]), np.array([[-1.0, 0.0, 0.0]]), np.zeros(2))
     np.testing.assert_allclose(inset, [[0.06 - P.LIP_INSET, 0.0, 0.02 - P.LIP_DROP]], atol=1e-9)
 
+
+def test_place_in_the_bottom_drawer_keeps_clear_of_the_drawer_above():
+    """The open bottom drawer sits half under the middle one: the place point moves toward the drawer's
+    open end (a bowl lowered at the region's centre lands on the middle drawer), staying in the region."""
+    ex = cpu_expert("libero_10", 3)   # put the black bowl in the bottom drawer of the cabinet and close it
+    plan = ex.plan
+    assert plan.subgoal_names(0) == ["pull", "pick", "push"]
+    jadr, thr, op = int(plan.check_jadr[0, 0]), float(plan.check_thr[0, 0]), int(plan.check_op[0, 0])
+    raw = settled_obs(ex, qpos_edit={jadr: thr + (0.02 if op >= P.OPS["gt"] else -0.02)})
+    ob, r = prim.observe(ex.tables, raw), prim.row(ex.tables, 0, 1)
+    site = np.asarray(prim._target_point(r, ob))
+    moved = np.asarray(prim._under_roof(r, ob, jnp.asarray(site), r["excl"]))
+    out = np.asarray(ex.env.data.xmat[int(plan.body[0, 2])]).reshape(3, 3) @ plan.out_dir[0, 2]
+    shift = moved - site
+    assert shift[2] == 0.0 and np.all(np.abs(shift[:2]) <= plan.target_half[0, 1, :2] - 0.01 + 1e-6)
+    assert shift[:2] @ out[:2] > 0.015, f"shift {shift.round(3)} vs the drawer's outward {out.round(2)}"
+    # A region with nothing above keeps its centre (libero_goal task 5: the front of the stove).
+    ex5 = cpu_expert("libero_goal", 5)
+    ob5, r5 = prim.observe(ex5.tables, settled_obs(ex5)), prim.row(ex5.tables, 0, 0)
+    t5 = prim._target_point(r5, ob5)
+    np.testing.assert_allclose(np.asarray(prim._under_roof(r5, ob5, t5, r5["excl"])), np.asarray(t5), atol=1e-7)
+
 # ---- (b) short closed-loop rollouts reach the object -----------------------------------------------------
 
 def _world_grasp(ex: CpuExpert, ps, sub: int) -> np.ndarray:
