@@ -82,9 +82,14 @@ def test_matches_reference_every_step(ref_case):
             if not touched:
                 worst_free = max(worst_free, dq)
                 assert dq <= TOL_FREE_SPACE, f"step {steps} ({phase}): |dqpos| {dq:.3g} before any gripper contact"
-            assert dq <= TOL_CONTACT, f"step {steps} ({phase}): |dqpos| {dq:.3g}"
+            assert dq <= TOL_CONTACT, f"step {steps} ({phase}): |dqpos| {dq:.3g} one step after syncing"
             assert np.abs(ours.eef_pos - d.site_xpos[site]).max() <= TOL_CONTACT
             worst = max(worst, dq)
+            if touched:
+                # In contact, round-off differences (BLAS kernels differ by CPU) grow chaotically over a grasp
+                # (seen: 1e-15 -> 1e-3 in 5 steps), so from the first touch each step starts from the
+                # reference's own physics state: the check is then one controller step + physics, not chaos.
+                mujoco.mj_copyData(ours.data, m, d._data)
     assert touched, "the probe never touched anything: it no longer checks contact dynamics"
     print(f"{suite} {task}: {steps} steps, max |dqpos| free space {worst_free:.2e}, overall {worst:.2e}")
 
