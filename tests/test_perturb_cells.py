@@ -2,15 +2,12 @@
 instructions). No MJX: scene infos are built from the bundles directly, cells are checked as pytrees."""
 from __future__ import annotations
 
-import json
 
 import jax
-import jax.numpy as jnp
-import mujoco
 import numpy as np
 import pytest
 
-from mjx_tasks import paths, scene as scene_lib
+from mjx_tasks import scene as scene_lib
 from mjx_tasks.env import PERTURBATION_KEYS
 from perturbations import base, cells, language, layout, noise
 
@@ -19,13 +16,7 @@ ALL = ("camera", "init", "noise", "light", "background", "layout", "language")
 
 
 def _scene_info(tasks: tuple[int, ...], edits=scene_lib.DEFAULT_EDITS, suite: str = SUITE) -> base.SceneInfo:
-    specs = tuple(json.loads((paths.task_dir(suite) / f"{t:02d}.json").read_text()) for t in tasks)
-    sid = specs[0]["scene"]
-    m, robot = scene_lib.load_model(sid, edits), scene_lib.robot_spec(sid)
-    adr = np.array([m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in robot["arm_joints"]])
-    return base.SceneInfo(mj_model=m, task_specs=specs, instructions=tuple(s["language"] for s in specs),
-                          arm_qpos_adr=adr, nominal_arm_qpos=np.asarray(robot["init_qpos"]), suite=suite,
-                          task_ids=tasks)
+    return base.scene_info_from_cache(suite, tasks, edits)
 
 
 @pytest.fixture(scope="module")

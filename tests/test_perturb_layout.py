@@ -6,7 +6,6 @@ execution model as the env) on the libero_spatial scene built with 5 distractors
 only to check that the axis goes through `reset` unchanged (level 0 bit for bit, level 3 = CPU qpos)."""
 from __future__ import annotations
 
-import json
 
 import jax
 import jax.numpy as jnp
@@ -24,13 +23,7 @@ EDITS = scene_lib.SceneEdits(distractors=5)
 
 
 def _scene_info(suite: str, tasks: tuple[int, ...], edits) -> base.SceneInfo:
-    specs = tuple(json.loads((paths.task_dir(suite) / f"{t:02d}.json").read_text()) for t in tasks)
-    sid = specs[0]["scene"]
-    m, robot = scene_lib.load_model(sid, edits), scene_lib.robot_spec(sid)
-    adr = np.array([m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in robot["arm_joints"]])
-    return base.SceneInfo(mj_model=m, task_specs=specs, instructions=tuple(s["language"] for s in specs),
-                          arm_qpos_adr=adr, nominal_arm_qpos=np.asarray(robot["init_qpos"]), suite=suite,
-                          task_ids=tasks)
+    return base.scene_info_from_cache(suite, tasks, edits)
 
 
 @pytest.fixture(scope="module")
