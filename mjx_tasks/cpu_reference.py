@@ -16,12 +16,13 @@ the first control step after a state load (`reference_first_step`).
 """
 from __future__ import annotations
 
-import copy
 import time
 from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+
+from mjx_tasks.scene import with_fixture_poses
 
 ACTION_DIM = 7
 _ROBOT_KEYS = ("arm_joints", "arm_actuators", "gripper_joints", "gripper_actuators", "eef_site", "init_qpos",
@@ -86,12 +87,7 @@ class CpuOSCEnv:
         if missing:
             raise ValueError(f"robot spec lacks {missing}; pass the scene's robot.json")
         if fixture_poses:
-            model = copy.deepcopy(model)
-            for name, pose in fixture_poses.items():
-                b = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
-                if b < 0:
-                    raise ValueError(f"fixture body {name!r} not in the model")
-                model.body_pos[b], model.body_quat[b] = pose["pos"], pose["quat"]
+            model = with_fixture_poses(model, fixture_poses)
         self.model, self.robot = model, robot
         m = model
         self.data = mujoco.MjData(m)

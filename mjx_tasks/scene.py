@@ -236,6 +236,20 @@ def load_model(scene_id: str, edits: SceneEdits = DEFAULT_EDITS) -> mujoco.MjMod
     return mujoco.MjModel.from_binary_path(str(path))
 
 
+def with_fixture_poses(m: mujoco.MjModel, fixture_poses: dict) -> mujoco.MjModel:
+    """A copy of `m` with a task's fixture placement (export.py's `fixture_poses`: body name -> pos, quat),
+    as LIBERO sets body_pos / body_quat at reset."""
+    import copy
+
+    m = copy.deepcopy(m)
+    for name, pose in fixture_poses.items():
+        b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)
+        if b < 0:
+            raise ValueError(f"fixture body {name!r} not in the scene")
+        m.body_pos[b], m.body_quat[b] = pose["pos"], pose["quat"]
+    return m
+
+
 def robot_spec(scene_id: str) -> dict:
     """The scene's robot.json (controller constants read off the reference robot by the export)."""
     p = paths.scene_dir() / scene_id / "robot.json"

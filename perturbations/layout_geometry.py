@@ -14,7 +14,6 @@ perturbations/layout.py reads these tables inside JAX.
 """
 from __future__ import annotations
 
-import copy
 import functools
 from dataclasses import dataclass
 
@@ -118,12 +117,7 @@ def _ray_down(m: mujoco.MjModel, d: mujoco.MjData, xy, z: float, exclude: int) -
 def _ray_model(m: mujoco.MjModel, fixture_poses: dict) -> mujoco.MjModel:
     """A copy with the task's fixture poses, in which rays see exactly the collidable geoms: the others
     go to group 5 (left out by _ray_down), collision geoms (often transparent: mj_ray skips those) opaque."""
-    m = copy.deepcopy(m)
-    for name, pose in fixture_poses.items():
-        b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)
-        if b < 0:
-            raise ValueError(f"fixture body {name!r} not in the scene")
-        m.body_pos[b], m.body_quat[b] = pose["pos"], pose["quat"]
+    m = scene_lib.with_fixture_poses(m, fixture_poses)
     collidable = (m.geom_contype != 0) | (m.geom_conaffinity != 0)
     m.geom_group[~collidable] = 5
     m.geom_rgba[collidable, 3] = 1.0
