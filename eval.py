@@ -27,7 +27,6 @@ import datetime
 import json
 import os
 import re
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -42,12 +41,6 @@ def _on_gpu() -> bool:
     return any(d.platform == "gpu" for d in jax.devices())
 
 
-def _git_commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=ROOT, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def _device_name() -> str:
@@ -250,6 +243,7 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
     if a.rerun is not None and not a.rerun.endswith(".rrd"):
         raise SystemExit(f"eval.py: --rerun wants a PATH.rrd, got {a.rerun!r}")
     from mjx_tasks import engine, grid, tables
+    from mjx_tasks.paths import git_commit
 
     grid_label = "smoke" if g["smoke"] else ("libero" if g["axes"] == [grid.NONE_AXIS] else "grid")
     name = a.name or _label(f"{grid_label}-{a.policy}-s{a.seed}")
@@ -259,7 +253,7 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
                      "obs_format": fmt.name if fmt else None, "render_size": a.render_size or (fmt.size if fmt else 128),
                      "max_worlds": g["max_worlds"], "devices": a.devices}
     config = {"result_config": result_config, "command": "python eval.py " + " ".join(argv),
-              "git_commit": _git_commit(), "device": _device_name(), "date": datetime.date.today().isoformat()}
+              "git_commit": git_commit(), "device": _device_name(), "date": datetime.date.today().isoformat()}
     store.open(config)
     rr = None
     if a.rerun:

@@ -15,7 +15,6 @@ import argparse
 import datetime
 import json
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -29,6 +28,7 @@ from mujoco import mjx  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from mjx_tasks import arm as arm_lib  # noqa: E402
+from mjx_tasks import paths  # noqa: E402
 from mjx_tasks import controller as osc  # noqa: E402
 from mjx_tasks.batched import BatchedEnv  # noqa: E402
 from mjx_tasks.env import EnvConfig, LiberoEnv  # noqa: E402
@@ -87,8 +87,7 @@ def main(argv=None) -> None:
     p.add_argument("--suite", default="libero_spatial")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                            cwd=Path(__file__).parent).stdout.strip() or "unknown"
+    commit = paths.git_commit()
     meta = {"device": jax.devices()[0].device_kind, "date": datetime.date.today().isoformat(), "git_commit": commit,
             "command": "python bench/env_profile.py " + " ".join(sys.argv[1:] if argv is None else argv)}
     for n in [int(x) for x in a.worlds.split(",")]:

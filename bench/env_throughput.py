@@ -13,7 +13,6 @@ import argparse
 import datetime
 import json
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -28,7 +27,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from mjx_tasks import cpu_reference, scene  # noqa: E402
+from mjx_tasks import cpu_reference, paths, scene  # noqa: E402
 from mjx_tasks.batched import BatchedEnv, RenderConfig  # noqa: E402
 from mjx_tasks.env import EnvConfig, LiberoEnv  # noqa: E402
 
@@ -118,8 +117,7 @@ def main(argv=None) -> None:
     # The CPU baseline first, before the GPU holds memory, so every record carries the ratio.
     cpu = cpu_process_rate(a.suite, a.cpu_steps)
     print(f"[bench] one CPU MuJoCo process: {cpu:.1f} control steps/s", file=sys.stderr)
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                            cwd=Path(__file__).parent).stdout.strip() or "unknown"
+    commit = paths.git_commit()
     meta = {"device": jax.devices()[0].device_kind, "date": datetime.date.today().isoformat(),
             "git_commit": commit, "command": "python bench/env_throughput.py " + " ".join(sys.argv[1:] if argv is None else argv),
             "scene_edits": scene.DEFAULT_EDITS.tag()}

@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -103,11 +102,7 @@ def _append(path: Path, rec: dict) -> None:
 
 
 def _provenance(argv: list[str] | None) -> dict:
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                                cwd=Path(__file__).resolve().parents[1], check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        commit = "unknown"
+    commit = paths.git_commit()
     args = sys.argv[1:] if argv is None else argv
     return {"device": "cpu", "date": datetime.date.today().isoformat(), "git_commit": commit,
             "command": "python -m mjx_tasks.expert_cpu " + " ".join(args)}

@@ -36,7 +36,6 @@ import datetime
 import functools
 import io
 import json
-import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
@@ -791,7 +790,7 @@ def record_main(argv: list[str]) -> list[dict]:
     out = Path(a.out or f"runs/fidelity/{a.suite}.npz")
     eps = fidelity_record.record(a.suite, [(t, i) for t in tasks for i in inits], out, steps=a.steps,
                                  after_success=a.after_success, source=a.source, seed=a.seed,
-                                 command="python eval.py fidelity " + " ".join(argv), git_commit=_git_commit())
+                                 command="python eval.py fidelity " + " ".join(argv), git_commit=paths.git_commit())
     print(f"{len(eps)} episode(s) written to {out}")
     return [{"task": e.task, "init_index": e.init_index, "steps": e.steps, "first_success_step": e.first_success_step}
             for e in eps]
@@ -936,7 +935,7 @@ def to_record(res: dict, argv: Sequence[str]) -> dict:
     head = "mjx-reference" if "mjx-reference" in rec["comparisons"] else "mjx-cpu"
     rec["comparisons"] = {k: (c if k == head else {n: v for n, v in c.items() if n != "per_step"})
                           for k, c in rec["comparisons"].items()}
-    rec.update(device=_device(), date=datetime.date.today().isoformat(), git_commit=_git_commit(),
+    rec.update(device=_device(), date=datetime.date.today().isoformat(), git_commit=paths.git_commit(),
                command="python eval.py fidelity " + " ".join(argv))
     return rec
 
@@ -968,14 +967,6 @@ def format_table(res: dict) -> str:
 
 def _device() -> str:
     return jax.devices()[0].device_kind
-
-
-def _git_commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=paths.REPO_ROOT, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 if __name__ == "__main__":

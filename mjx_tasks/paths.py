@@ -31,3 +31,14 @@ def scene_dir() -> Path:
 
 def bundle_dir() -> Path:
     return libero_root() / "bundles"
+
+
+def git_commit() -> str:
+    """Short commit of the checkout, for benchmark records ("unknown" outside a git checkout)."""
+    import subprocess
+
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=REPO_ROOT, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
