@@ -7,7 +7,7 @@ objects' positions, goal atoms, the contact term of every goal atom); `mjx_tasks
 replays the actions open loop in the reference LIBERO env on CPU and compares. Nothing here imports LIBERO.
 
 Row 0 of every trajectory is the settled state (LIBERO's 10 no-op steps after loading the init state),
-row t the state after action t, as in `fidelity.Trace`. An episode ends `after_success` steps after its
+row t the state after action t, as in `fidelity_trace.Trace`. An episode ends `after_success` steps after its
 first success (LIBERO's evaluation stops at success; a few more steps show that the outcome holds) or at
 the horizon. Unlike `BatchedEnv.step` a succeeded world is not latched: it keeps following the policy
 until the whole batch is through, and its trajectory is cut at its own end.
