@@ -70,3 +70,39 @@ def test_torch_prefix_script_tiny(tmp_path):
         assert FIELDS <= set(r) and r["substrate"] == "prefix" and np.isfinite(r["mean_ms"])
     assert recs["torch"]["params"] == recs["jax"]["params"]    # the same architecture on both sides
     assert "JAX / torch" in res.stdout
+
+
+def _latency_trace():
+    sys.path.insert(0, os.path.join(ROOT, "bench"))
+    import latency_trace
+    return latency_trace
+
+
+def test_trace_summary_on_a_constructed_gpu_trace():
+    lt = _latency_trace()
+    gpu, cpu = 7, 1
+    meta = [{"ph": "M", "pid": gpu, "name": "process_name", "args": {"name": "/device:GPU:0"}},
+            {"ph": "M", "pid": cpu, "name": "process_name", "args": {"name": "/host:CPU"}}]
+    k = lambda name, ts, dur, op: {"ph": "X", "pid": gpu, "tid": 1, "ts": ts, "dur": dur, "name": name,  # noqa: E731
+                                   "args": {"correlation_id": 1, "hlo_op": op}}
+    events = meta + [k("sm90_xmma_gemm_bf16", 0, 10, "dot.1"), k("fusion_3", 5, 10, "fusion.3"),   # overlap 5
+                     k("cudnn_fmha_fwd", 30, 4, "custom-call.2"), k("sm90_xmma_gemm_bf16", 40, 6, "dot.7"),
+                     {"ph": "X", "pid": cpu, "tid": 2, "ts": 0, "dur": 50, "name": "PjitFunction(act)"}]
+    s = lt.summarize({"traceEvents": events}, calls=2, wall_ms=[0.1, 0.3])
+    assert s["device_events"] == 4 and s["host_events"] == 1 and s["kernels_per_call"] == 2
+    assert s["device_busy_ms_per_call"] == pytest.approx((15 + 4 + 6) / 1e3 / 2)   # union, not the sum
+    assert s["kernel_sum_ms_per_call"] == pytest.approx(30 / 1e3 / 2)
+    assert s["device_span_ms_per_call"] == pytest.approx(46 / 1e3 / 2)
+    assert s["by_kind_ms_per_call"] == {"gemm": 0.008, "fusion": 0.005, "attention": 0.002}
+    assert s["top_kernels_ms_per_call"][0] == ["sm90_xmma_gemm_bf16", 0.008]
+    assert s["wall_ms_mean"] == pytest.approx(0.2)
+
+
+def test_trace_cli_on_cpu_writes_a_record(tmp_path):
+    lt = _latency_trace()
+    out = tmp_path / "trace.jsonl"
+    rec = lt.main(["--scale", "tiny", "--calls", "2", "--warmup", "1", "--out", str(out),
+                   "--trace-dir", str(tmp_path / "traces")])
+    assert json.loads(out.read_text()) == rec and rec["calls"] == 2 and rec["wall_ms_mean"] > 0
+    assert rec["host_events"] > 0 and rec["device_events"] == 0          # CPU: no CUPTI kernels
+    assert (tmp_path / "traces" / "effvla_tiny_default.json.gz").exists()
