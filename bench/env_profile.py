@@ -56,7 +56,7 @@ def part_fn(name: str, benv: BatchedEnv, steps: int, actions: jax.Array):
 
         return jax.jit(lambda s: jax.vmap(world)(s.task, s.data).qpos)
     if name == "controller":
-        def world(state, a):
+        def world_ctrl(state, a):
             q, qd = state.data.qpos[env.arm.qpos_adr], state.data.qvel[env.arm.dof_adr]
             cs = osc.set_goal(env.osc, state.osc, q, a)
 
@@ -70,7 +70,7 @@ def part_fn(name: str, benv: BatchedEnv, steps: int, actions: jax.Array):
 
             return jax.lax.fori_loop(0, sub * steps, body, (cs, 0.0))[1]
 
-        return jax.jit(lambda s: jax.vmap(world)(s, actions[0]))
+        return jax.jit(lambda s: jax.vmap(world_ctrl)(s, actions[0]))
     if name == "env":
         def run(s):
             return jax.lax.scan(lambda s, a: (benv.step(s, a, render=False), None), s, actions)[0].data.qpos

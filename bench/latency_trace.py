@@ -102,13 +102,16 @@ def load_perfetto(log_dir: str) -> tuple[dict | list, str]:
 
 
 def trace_act(substrate: str, scale: str, dtype: str, calls: int, warmup: int, log_dir: str,
-              attn_impl: str = "auto", scan_layers: bool | None = None) -> tuple[dict | list, list[float], str]:
+              attn_impl: str = "auto", scan_layers: bool | None = None, fuse: bool = False
+              ) -> tuple[dict | list, list[float], str]:
     import jax
 
     from effvla_jax import latency, policy, scales
 
     cfg = latency.prepare(scales.make_config(substrate, scale), dtype, attn_impl, scan_layers)
     params = latency.random_params(cfg)
+    if fuse:
+        params = policy.fuse_projections(params)
     obs = latency.latency_obs(cfg)
     key = jax.random.PRNGKey(0)
     act = jax.jit(policy.act, static_argnums=1)
@@ -133,6 +136,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--attn-impl", default="auto")
     ap.add_argument("--scan-layers", action="store_true")
+    ap.add_argument("--fuse-projections", action="store_true")
     ap.add_argument("--tag", default=None, help="label stored in the record (e.g. the XLA flags tried)")
     ap.add_argument("--trace-dir", default=None, help="where to keep the perfetto trace (default: not kept)")
     ap.add_argument("--out", default=None, help="append the summary as one JSON line to this file")
@@ -145,7 +149,7 @@ def main(argv: list[str] | None = None) -> dict:
     log_dir = tempfile.mkdtemp(prefix="latency_trace_")
     try:
         trace, wall, path = trace_act(a.substrate, a.scale, a.dtype, a.calls, a.warmup, log_dir, a.attn_impl,
-                                      a.scan_layers or None)
+                                      a.scan_layers or None, a.fuse_projections)
         summary = summarize(trace, a.calls, wall)
         if a.trace_dir:
             os.makedirs(a.trace_dir, exist_ok=True)
@@ -154,7 +158,8 @@ def main(argv: list[str] | None = None) -> dict:
     finally:
         shutil.rmtree(log_dir, ignore_errors=True)
     rec = latency.record({"substrate": a.substrate, "scale": a.scale, "dtype": a.dtype,
-                          "attn_impl": a.attn_impl, "scan_layers": a.scan_layers, **summary},
+                          "attn_impl": a.attn_impl, "scan_layers": a.scan_layers, "fused": a.fuse_projections,
+                          **summary},
                          "python bench/latency_trace.py " + " ".join(sys.argv[1:] if argv is None else argv), a.tag)
     print(f"{a.substrate} {a.scale} on {jax.devices()[0].device_kind}: wall {summary['wall_ms_mean']:.2f} ms/call, "
           f"device busy {summary['device_busy_ms_per_call']:.2f} ms/call over {summary['kernels_per_call']:.0f} "

@@ -27,6 +27,10 @@ VARIANTS = {
     "scan": ("", ["--scan-layers"]),
     # The einsum attention instead of cuDNN's fused kernel.
     "xla_attn": ("", ["--attn-impl", "xla"]),
+    # q/k/v and gate/up as one GEMM each (policy.fuse_projections): fewer, wider GEMMs; with graphs.
+    "fused": ("", ["--fuse-projections"]),
+    "fused_graphs": ("--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL "
+                     "--xla_gpu_graph_min_graph_size=1", ["--fuse-projections"]),
 }
 
 

@@ -220,9 +220,13 @@ def decoder_layer(layer: Params, cfg: LanguageConfig, x: jax.Array, positions: j
     H, K, D = cfg.num_heads, cfg.num_kv_heads, cfg.head_dim
     a = layer["self_attn"]
     h = rms_norm(x, layer["input_layernorm"]["weight"], cfg.rms_eps)
-    q = linear(a["q_proj"], h).reshape(B, T, H, D)
-    k = linear(a["k_proj"], h).reshape(B, T, K, D)
-    v = linear(a["v_proj"], h).reshape(B, T, K, D)
+    if "qkv_proj" in a:  # fused (fuse_projections): one GEMM instead of three
+        q, k, v = jnp.split(linear(a["qkv_proj"], h), [H * D, (H + K) * D], axis=-1)
+        q, k, v = q.reshape(B, T, H, D), k.reshape(B, T, K, D), v.reshape(B, T, K, D)
+    else:
+        q = linear(a["q_proj"], h).reshape(B, T, H, D)
+        k = linear(a["k_proj"], h).reshape(B, T, K, D)
+        v = linear(a["v_proj"], h).reshape(B, T, K, D)
     cos, sin = rope_cos_sin(positions, D, cfg.rope_theta)
     q = apply_rope(q, cos, sin)
     k = apply_rope(k, cos, sin)
@@ -239,7 +243,11 @@ def decoder_layer(layer: Params, cfg: LanguageConfig, x: jax.Array, positions: j
     x = x + linear(a["o_proj"], o.reshape(B, T, H * D))
     m = layer["mlp"]
     h = rms_norm(x, layer["post_attention_layernorm"]["weight"], cfg.rms_eps)
-    x = x + linear(m["down_proj"], jax.nn.silu(linear(m["gate_proj"], h)) * linear(m["up_proj"], h))
+    if "gate_up_proj" in m:
+        gate, up = jnp.split(linear(m["gate_up_proj"], h), 2, axis=-1)
+    else:
+        gate, up = linear(m["gate_proj"], h), linear(m["up_proj"], h)
+    x = x + linear(m["down_proj"], jax.nn.silu(gate) * up)
     return x, (k, v)
 
 
@@ -313,6 +321,33 @@ def stack_layers(params: Params) -> Params:
     if isinstance(layers, dict):
         return params
     return {**params, "layers": jax.tree.map(lambda *xs: jnp.stack(xs), *layers)}
+
+
+def _concat_linears(ps: list[Params]) -> Params:
+    out = {"kernel": jnp.concatenate([p["kernel"] for p in ps], axis=-1)}
+    if any("bias" in p for p in ps):
+        out["bias"] = jnp.concatenate([p["bias"] if "bias" in p else jnp.zeros(p["kernel"].shape[-1:],
+                                                                                 p["kernel"].dtype) for p in ps], -1)
+    return out
+
+
+def fuse_layer(layer: Params) -> Params:
+    """One layer with q/k/v and gate/up concatenated along the output axis (same math, fewer and
+    wider GEMMs: at batch 1 the k/v projections alone are too narrow to fill the GPU)."""
+    a, m = layer["self_attn"], layer["mlp"]
+    if "qkv_proj" in a:
+        return layer
+    attn = {"qkv_proj": _concat_linears([a["q_proj"], a["k_proj"], a["v_proj"]]), "o_proj": a["o_proj"]}
+    mlp = {"gate_up_proj": _concat_linears([m["gate_proj"], m["up_proj"]]), "down_proj": m["down_proj"]}
+    return {**layer, "self_attn": attn, "mlp": mlp}
+
+
+def fuse_projections(params: Params) -> Params:
+    """Copy of LM params with every layer fused (`fuse_layer`); for inference, the checkpoint layout
+    stays unfused. Works on a list of layers or a stacked dict (stack_layers)."""
+    layers = params["layers"]
+    fused = fuse_layer(layers) if isinstance(layers, dict) else [fuse_layer(layer) for layer in layers]
+    return {**params, "layers": fused}
 
 
 def extend_cache(cache: tuple[KV, ...] | None, new: tuple[KV, ...]) -> tuple[KV, ...]:

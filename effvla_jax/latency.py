@@ -8,7 +8,7 @@ Random weights at real sizes, created on the device in the target dtype (no host
 
 CLI (wired as `python eval.py latency ...`):
   --substrate S --scale V/L/A [--dtype bf16] [--all] [--runs N] [--warmup N] [--out FILE]
-  [--attn-impl auto|xla|cudnn] [--head-attn-impl xla|cudnn] [--scan-layers] [--prefix]
+  [--attn-impl auto|xla|cudnn] [--head-attn-impl xla|cudnn] [--scan-layers] [--prefix] [--fuse-projections]
 `--all` = the 8 substrates at l/l/l + the deviation-table sweeps (scales.paper_cells()).
 """
 
@@ -102,10 +102,13 @@ def _summary(times: list[float]) -> dict[str, float]:
 
 def profile(cfg: policy.PolicyConfig, dtype: str = "bfloat16", runs: int = 100, warmup: int = 10,
             *, attn_impl: str = "auto", scan_layers: bool | None = None,
-            head_attn_impl: str | None = None, seed: int = 0) -> dict:
-    """Latency of `policy.act` at batch 1 (see the module docstring)."""
+            head_attn_impl: str | None = None, seed: int = 0, fuse: bool = False) -> dict:
+    """Latency of `policy.act` at batch 1 (see the module docstring); `fuse`: with the fused-projection
+    inference layout (policy.fuse_projections)."""
     cfg = prepare(cfg, dtype, attn_impl, scan_layers, head_attn_impl)
     params = random_params(cfg, seed)
+    if fuse:
+        params = policy.fuse_projections(params)
     jax.block_until_ready(params)
     obs = latency_obs(cfg, 1, seed)
     key = jax.random.PRNGKey(seed)
@@ -122,7 +125,7 @@ def profile(cfg: policy.PolicyConfig, dtype: str = "bfloat16", runs: int = 100, 
            **_summary(times), "params": policy.count_params(params), "runs": runs, "warmup": warmup,
            "compile_s": compile_s, "attn_impl": cfg.language.attn_impl,
            "head_attn_impl": cfg.head.attn_impl or cfg.language.attn_impl,
-           "scan_layers": cfg.language.scan_layers, "batch": 1, "chunk": cfg.chunk, "flops": flops}
+           "scan_layers": cfg.language.scan_layers, "fused": fuse, "batch": 1, "chunk": cfg.chunk, "flops": flops}
     if flops:
         res["tflop_per_s"] = flops / (res["mean_ms"] * 1e-3) / 1e12
     if "decode_steps" in aux:
@@ -152,13 +155,15 @@ def prefix_forward(params: policy.Params, cfg: policy.PolicyConfig, obs: dict):
 
 def profile_prefix(cfg: policy.PolicyConfig, dtype: str = "bfloat16", runs: int = 100, warmup: int = 10,
                    *, attn_impl: str = "auto", scan_layers: bool | None = None, seed: int = 0,
-                   outputs: str = "kv") -> dict:
+                   outputs: str = "kv", fuse: bool = False) -> dict:
     """Latency of the V+L prefix (no head), for the comparison against HF transformers.
     outputs "kv": returns the hidden states and every layer's KV cache (what HF returns with
     use_cache=True); "scalar": the same computation reduced to one number."""
     cfg = prepare(dataclasses.replace(cfg, proprio_dim=0), dtype, attn_impl, scan_layers)
     params = random_params(cfg, seed)
     params = {k: v for k, v in params.items() if k != "head"}
+    if fuse:
+        params = policy.fuse_projections(params)
     obs = latency_obs(cfg, 1, seed)
     def reduced(params, cfg, obs):
         # The same work with one scalar out: if this is much faster, the cost is in the outputs.
@@ -175,7 +180,7 @@ def profile_prefix(cfg: policy.PolicyConfig, dtype: str = "bfloat16", runs: int 
     res = {"substrate": "prefix", "scale": cfg.scale, "dtype": cfg.compute_dtype, "impl": "jax",
            **_summary(times), "params": policy.count_params(params), "runs": runs, "warmup": warmup,
            "compile_s": compile_s, "attn_impl": cfg.language.attn_impl,
-           "scan_layers": cfg.language.scan_layers, "batch": 1, "prefix_outputs": outputs,
+           "scan_layers": cfg.language.scan_layers, "fused": fuse, "batch": 1, "prefix_outputs": outputs,
            "prefix_tokens": cfg.num_vision_tokens + cfg.max_text_tokens, "flops": flops}
     if flops:
         res["tflop_per_s"] = flops / (res["mean_ms"] * 1e-3) / 1e12
@@ -242,6 +247,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="attention kernel of the head / FAST decode steps (default: as the LM)")
     ap.add_argument("--scan-layers", action="store_true", help="lax.scan over LM layers")
     ap.add_argument("--prefix", action="store_true", help="also time the V+L prefix alone")
+    ap.add_argument("--fuse-projections", action="store_true",
+                    help="fused q/k/v and gate/up GEMMs (policy.fuse_projections), the inference layout")
     ap.add_argument("--out", help="append one JSON line per measurement to this file")
     ap.add_argument("--tag", default=None, help="label stored in every record (e.g. the XLA flags tried)")
     return ap
@@ -257,14 +264,16 @@ def main(argv: list[str] | None = None, command: str | None = None) -> list[dict
     for sub, scale in todo:
         cfg = scales.make_config(sub, scale)
         r = profile(cfg, args.dtype, args.runs, args.warmup, attn_impl=args.attn_impl,
-                    scan_layers=args.scan_layers or None, head_attn_impl=args.head_attn_impl)
+                    scan_layers=args.scan_layers or None, head_attn_impl=args.head_attn_impl,
+                    fuse=args.fuse_projections)
         results.append(record(r, command, args.tag))
         print(format_table(results[-1:]).splitlines()[-1], flush=True)
     if args.prefix:
         scale = todo[0][1] if args.scale in scales.OURS else "l/l/l"
         for outputs in ("kv", "scalar"):
             r = profile_prefix(scales.make_config("effvla", scale), args.dtype, args.runs, args.warmup,
-                               attn_impl=args.attn_impl, scan_layers=args.scan_layers or None, outputs=outputs)
+                               attn_impl=args.attn_impl, scan_layers=args.scan_layers or None, outputs=outputs,
+                               fuse=args.fuse_projections)
             results.append(record(r, command, args.tag))
     print()
     print(format_table(results))

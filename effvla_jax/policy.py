@@ -209,6 +209,19 @@ def create(key: jax.Array, cfg: PolicyConfig) -> Params:
     return params
 
 
+def fuse_projections(params: Params) -> Params:
+    """Inference layout: q/k/v (and the LM's gate/up) projections concatenated in the vision tower,
+    the LM and a Qwen-layer head (OFT-TF / EffVLA families), for fewer, wider GEMMs. `act` gives the
+    same chunk (up to rounding) with either layout; training and checkpoints use the unfused one."""
+    out = {**params, "vision": vision.fuse_projections(params["vision"]),
+           "language": language.fuse_projections(params["language"])}
+    head = params.get("head")
+    if isinstance(head, dict) and isinstance(head.get("layers"), list) and all(
+            "self_attn" in layer and "mlp" in layer and "gate_proj" in layer["mlp"] for layer in head["layers"]):
+        out["head"] = {**head, "layers": [language.fuse_layer(layer) for layer in head["layers"]]}
+    return out
+
+
 def count_params(tree: Any) -> int:
     """Number of scalars in a param tree (arrays or ShapeDtypeStructs)."""
     return int(sum(int(np.prod(x.shape)) for x in jax.tree.leaves(tree)))

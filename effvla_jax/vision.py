@@ -155,9 +155,12 @@ def _encoder_layer(layer: Params, cfg: VisionConfig, x: jax.Array, mask: jax.Arr
     D = E // H
     a = layer["self_attn"]
     h = layer_norm(layer["layer_norm1"], x, cfg.layer_norm_eps)
-    q = _linear(a["q_proj"], h).reshape(B, N, H, D)
-    k = _linear(a["k_proj"], h).reshape(B, N, H, D)
-    v = _linear(a["v_proj"], h).reshape(B, N, H, D)
+    if "qkv_proj" in a:  # fused (fuse_projections)
+        q, k, v = (t.reshape(B, N, H, D) for t in jnp.split(_linear(a["qkv_proj"], h), 3, axis=-1))
+    else:
+        q = _linear(a["q_proj"], h).reshape(B, N, H, D)
+        k = _linear(a["k_proj"], h).reshape(B, N, H, D)
+        v = _linear(a["v_proj"], h).reshape(B, N, H, D)
     o = attention_core(q, k, v, mask, cfg.attn_impl).reshape(B, N, E)
     x = x + _linear(a["out_proj"], o)
     h = layer_norm(layer["layer_norm2"], x, cfg.layer_norm_eps)
@@ -194,6 +197,21 @@ def _encode(params: Params, cfg: VisionConfig, x: jax.Array, key_valid: jax.Arra
     x = layer_norm(params["post_layernorm"], x, cfg.layer_norm_eps)
     pooled = _map_head(params["head"], cfg, x, key_valid) if cfg.use_head else None
     return x, pooled
+
+
+def fuse_projections(params: Params) -> Params:
+    """Copy of vision params with each layer's q/k/v projections concatenated into one 'qkv_proj'
+    (same math, one GEMM); for inference, the checkpoint layout stays unfused."""
+    def fuse(layer: Params) -> Params:
+        a = layer["self_attn"]
+        if "qkv_proj" in a:
+            return layer
+        names = ("q_proj", "k_proj", "v_proj")
+        qkv = {k: jnp.concatenate([a[n][k] for n in names], axis=-1) for k in ("kernel", "bias")}
+        return {**layer, "self_attn": {"qkv_proj": qkv, "out_proj": a["out_proj"]}}
+
+    enc = params["encoder"]
+    return {**params, "encoder": {**enc, "layers": [fuse(layer) for layer in enc["layers"]]}}
 
 
 # ----------------------------------------------------------------------------- fixed resolution

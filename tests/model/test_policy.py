@@ -185,3 +185,21 @@ def test_inputs_spec_matches_fake_obs():
     no_proprio = _cfg("oft", proprio_dim=0)
     assert "proprio" not in policy.inputs_spec(no_proprio, 1)
     assert no_proprio.prefix_len == no_proprio.num_vision_tokens + no_proprio.max_text_tokens
+
+
+@pytest.mark.parametrize("sub", ["effvla", "pi0"])
+def test_fused_projections_give_the_same_chunk(sub):
+    cfg, params, fn = _setup(sub)
+    fused = policy.fuse_projections(params)
+    lm0, v0 = fused["language"]["layers"][0], fused["vision"]["encoder"]["layers"][0]
+    assert set(lm0["self_attn"]) == {"qkv_proj", "o_proj"} and set(lm0["mlp"]) == {"gate_up_proj", "down_proj"}
+    assert set(v0["self_attn"]) == {"qkv_proj", "out_proj"}
+    if sub == "effvla":                                      # the Qwen-layer head is fused too
+        assert "qkv_proj" in fused["head"]["layers"][0]["self_attn"]
+    assert policy.count_params(fused) == policy.count_params(params)
+    _, batch = _batch(cfg, 3)
+    (a, _), (la, _) = fn(params, batch, KEY(0))
+    (b, _), (lb, _) = fn(fused, batch, KEY(0))
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=2e-5)
+    np.testing.assert_allclose(float(la), float(lb), rtol=2e-5)
+    assert policy.fuse_projections(fused)["language"]["layers"][0] == fused["language"]["layers"][0]  # idempotent
