@@ -218,64 +218,92 @@ def _hover(tb: Tables, grasp: jax.Array, top: jax.Array) -> jax.Array:
     return jnp.concatenate([grasp[:2], z[None]])
 
 
-def pick(tb: Tables, r: dict, ps, ob: Obs, holds: jax.Array) -> Cmd:
-    g = tb.grip
-    phase, t = ps.phase, ps.timer
-    entry = t == 0
-    item = r["body"]
-    xi, Ri = ob.xpos[item], ob.xmat[item]
+class _Grasp(NamedTuple):
+    """What a pick-and-place shares: the object's pose, the chosen grasp and the latches of phases 0-3."""
+    xi: jax.Array
+    cand: jax.Array
+    gpos: jax.Array
+    Rg: jax.Array
+    hover: jax.Array
+    held: jax.Array     # eef rotation latched when closing: the carry keeps it
+    offset: jax.Array
+    rot_err: jax.Array
+    slip: jax.Array
+
+
+def _grasp(tb: Tables, r: dict, ps, ob: Obs) -> _Grasp:
+    phase, entry = ps.phase, ps.timer == 0
+    xi, Ri = ob.xpos[r["body"]], ob.xmat[r["body"]]
     cw, ca, best = _choose(tb, r, ps, ob, xi, Ri)
     cand = jnp.where((phase == 0) & entry, best, ps.cand)
     gpos, gaxis = cw[cand], ca[cand]
     Rg = G.grip_frame(gaxis, DOWN, tb.home, tb.site_finger, tb.site_approach)
-    hover = _hover(tb, gpos, xi[2] + r["top"])
-    anchor = jnp.where(entry & ((phase == 2) | (phase == 3) | (phase == 6)), ob.eef, ps.anchor)
     offset = jnp.where(entry & ((phase == 3) | (phase == 4)), xi - ob.eef, ps.offset)
-    target = _under_roof(r, ob, _target_point(r, ob), r["excl"])
-    # Carry height: the object's bottom 4 cm above every box along the straight path, the palm 2 cm above
-    # every box within the hand's reach of the eef's path.
-    ignore = r["excl"]
+    # A rim-held bowl swings about the grasp: its distance to the hand, not its offset, tells a drop.
+    slip = jnp.abs(jnp.linalg.norm(xi - ob.eef) - jnp.linalg.norm(offset))
+    return _Grasp(xi, cand, gpos, Rg, _hover(tb, gpos, xi[2] + r["top"]), jnp.where(entry & (phase == 2), Rg, ps.rot),
+                  offset, G.rotation_error(Rg, ob.R), slip)
+
+
+def _carry_height(tb: Tables, r: dict, ob: Obs, gr: _Grasp, goal_xy: jax.Array) -> jax.Array:
+    """The object's bottom 4 cm above every box along the straight path to `goal_xy`, the palm 2 cm above
+    every box within the hand's reach of the eef's path."""
+    g, ignore, xi, offset = tb.grip, r["excl"], gr.xi, gr.offset
     s = jnp.linspace(0.0, 1.0, 12)[:, None]
-    path = xi[:2] * (1 - s) + target[:2] * s
+    path = xi[:2] * (1 - s) + goal_xy * s
     above_bottom = ob.eef[2] - (xi[2] + r["bottom"])
     surf = jax.vmap(lambda p: _surface(tb, ob, ignore, p, r["radius"] + 0.02))(path).max()
     surf_hand = jax.vmap(lambda p: _surface(tb, ob, ignore, p - offset[:2], HAND_CLEARANCE))(path).max()
-    h = jnp.maximum(jnp.maximum(surf + 0.04 + above_bottom, surf_hand + 0.02 - g.palm), ob.eef[2] + 0.04)
-    height = jnp.where(entry & (phase == 3), h, ps.height)
-    held = jnp.where(entry & (phase == 2), Rg, ps.rot)
-    place_xy = target[:2] - offset[:2]
-    held_above_bottom = -offset[2] - r["bottom"]
-    # Surfaces above the target region's top (a roof, the drawer above an open one) do not count.
-    place_z = _surface(tb, ob, ignore, target[:2], 0.8 * r["radius"], target[2] + r["target_top"]) + 0.012 \
-        + held_above_bottom
-    place = jnp.concatenate([place_xy, place_z[None]])
-    carry = jnp.concatenate([place_xy, height[None]])
-    lift = jnp.concatenate([anchor[:2], height[None]])
-    # A rim-held bowl swings about the grasp: its distance to the hand, not its offset, tells a drop.
-    slip = jnp.abs(jnp.linalg.norm(xi - ob.eef) - jnp.linalg.norm(offset))
+    return jnp.maximum(jnp.maximum(surf + 0.04 + above_bottom, surf_hand + 0.02 - g.palm), ob.eef[2] + 0.04)
+
+
+def _grasp_phases(ps, ob: Obs, gr: _Grasp, anchor: jax.Array, height: jax.Array) -> tuple[list, ...]:
+    """Phases 0-3 (approach, descend, close, lift): targets, rotations, grips, speeds, advance, fail."""
+    t = ps.timer
     near = lambda p, tol: jnp.linalg.norm(ob.eef - p) < tol  # noqa: E731
-    rot_err = G.rotation_error(Rg, ob.R)
-    aligned = rot_err < ALIGNED
+    aligned = gr.rot_err < ALIGNED
     f = jnp.zeros((), bool)
-    adv = [(near(hover, 0.012) & aligned & (t >= 2)) | (t >= 80),
-           near(gpos, 0.006) | (_stalled(ps, ob) & (t > 4)) | (t >= 40),
+    adv = [(near(gr.hover, 0.012) & aligned & (t >= 2)) | (t >= 80),
+           near(gr.gpos, 0.006) | (_stalled(ps, ob) & (t > 4)) | (t >= 40),
            t >= CLOSE_STEPS,
-           (ob.eef[2] >= height - 0.01) | (t >= 40),
-           ((jnp.linalg.norm(ob.eef[:2] - place_xy) < 0.008) & (t >= 2)) | (t >= 100),
-           (ob.eef[2] <= place_z + 0.004) | (_stalled(ps, ob) & (t > 3)) | (t >= 50),
-           t >= RELEASE_STEPS,
-           near(anchor + jnp.array([0.0, 0.0, 0.10]), 0.02) | (t >= 25)]
+           (ob.eef[2] >= height - 0.01) | (t >= 40)]
     # The finger gap cannot tell a thin rim (3-5 mm) from nothing (closing fingers creep toward 0): the
     # object not following the hand is the test.
     blocked = (t >= 10) & (ob.eef[2] < anchor[2] + 0.02)   # something above stops the lift
-    fails = [f, f, f, ((t > 2) & (slip > 0.03)) | blocked, slip > 0.04, slip > 0.04, f, f]
-    targets = [path_target(ob.eef, hover, rot_err), gpos, anchor, lift, carry, place, anchor,
-               anchor + jnp.array([0.0, 0.0, 0.10])]
-    grips = [OPEN, OPEN, CLOSE, CLOSE, CLOSE, CLOSE, OPEN, OPEN]
+    fails = [f, f, f, ((t > 2) & (gr.slip > 0.03)) | blocked]
+    targets = [path_target(ob.eef, gr.hover, gr.rot_err), gr.gpos, anchor,
+               jnp.concatenate([anchor[:2], height[None]])]
+    return targets, [gr.Rg] * 3 + [gr.held], [OPEN, OPEN, CLOSE, CLOSE], [0.05, 0.025, 0.02, 0.03], adv, fails
+
+
+def pick(tb: Tables, r: dict, ps, ob: Obs, holds: jax.Array) -> Cmd:
+    phase, t = ps.phase, ps.timer
+    entry = t == 0
+    gr = _grasp(tb, r, ps, ob)
+    anchor = jnp.where(entry & ((phase == 2) | (phase == 3) | (phase == 6)), ob.eef, ps.anchor)
+    target = _under_roof(r, ob, _target_point(r, ob), r["excl"])
+    height = jnp.where(entry & (phase == 3), _carry_height(tb, r, ob, gr, target[:2]), ps.height)
+    place_xy = target[:2] - gr.offset[:2]
+    held_above_bottom = -gr.offset[2] - r["bottom"]
+    # Surfaces above the target region's top (a roof, the drawer above an open one) do not count.
+    place_z = _surface(tb, ob, r["excl"], target[:2], 0.8 * r["radius"], target[2] + r["target_top"]) + 0.012 \
+        + held_above_bottom
+    place = jnp.concatenate([place_xy, place_z[None]])
+    carry = jnp.concatenate([place_xy, height[None]])
+    near = lambda p, tol: jnp.linalg.norm(ob.eef - p) < tol  # noqa: E731
+    targets, rots, grips, vmax, adv, fails = _grasp_phases(ps, ob, gr, anchor, height)
+    adv += [((jnp.linalg.norm(ob.eef[:2] - place_xy) < 0.008) & (t >= 2)) | (t >= 100),
+            (ob.eef[2] <= place_z + 0.004) | (_stalled(ps, ob) & (t > 3)) | (t >= 50),
+            t >= RELEASE_STEPS,
+            near(anchor + jnp.array([0.0, 0.0, 0.10]), 0.02) | (t >= 25)]
+    f = jnp.zeros((), bool)
+    fails += [gr.slip > 0.04, gr.slip > 0.04, f, f]
+    targets += [carry, place, anchor, anchor + jnp.array([0.0, 0.0, 0.10])]
+    grips += [CLOSE, CLOSE, OPEN, OPEN]
     lower_speed = jnp.where(ob.eef[2] - place_z > 0.05, 0.05, 0.02)
-    vmax = [0.05, 0.025, 0.02, 0.03, 0.04, lower_speed, 0.02, 0.04]
-    return _cmd(phase, targets, [Rg] * 3 + [held] * 5, grips, vmax, adv, fails,
-                Latch(cand, anchor, offset, height, held))
+    vmax += [0.04, lower_speed, 0.02, 0.04]
+    return _cmd(phase, targets, rots + [gr.held] * 4, grips, vmax, adv, fails,
+                Latch(gr.cand, anchor, gr.offset, height, gr.held))
 
 
 def _joint_reached(r: dict, ob: Obs) -> jax.Array:
