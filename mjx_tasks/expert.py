@@ -26,7 +26,7 @@ from mjx_tasks import expert_primitives as prim
 
 PRIVILEGED_KEYS = ("xpos", "xmat", "site_xpos", "site_xmat", "geom_xpos", "geom_xmat", "qpos", "atoms", "task")
 NUM_PHASES = (1, len(prim.PICK_PHASES), len(prim.PULL_PHASES), len(prim.PUSH_PHASES), len(prim.TWIST_PHASES),
-              len(prim.DOOR_PHASES))
+              len(prim.DOOR_PHASES), len(prim.INSERT_PHASES))
 
 
 class ExpertState(NamedTuple):
@@ -40,13 +40,14 @@ class ExpertState(NamedTuple):
     height: jax.Array   # carry height, latched when lifting
     rot: jax.Array      # [3, 3] eef rotation latched when grasping (held objects keep their yaw)
     prev: jax.Array     # [3] eef position one step ago (stall detection)
+    goal: jax.Array     # [3] a target found by a search, latched at a phase entry (INSERT: place, push end)
 
 
 def initial_state(num_worlds: int) -> ExpertState:
     z = jnp.zeros((num_worlds,), jnp.int32)
     v = jnp.zeros((num_worlds, 3), jnp.float32)
     eye = jnp.tile(jnp.eye(3, dtype=jnp.float32), (num_worlds, 1, 1))
-    return ExpertState(z, z, z, z, z, v, v, jnp.zeros((num_worlds,), jnp.float32), eye, v)
+    return ExpertState(z, z, z, z, z, v, v, jnp.zeros((num_worlds,), jnp.float32), eye, v, v)
 
 
 def _check(row: dict, ob: prim.Obs) -> jax.Array:
@@ -77,8 +78,11 @@ def world_step_verbose(tb: prim.Tables, ps: ExpertState, raw: dict[str, jax.Arra
     row = prim.row(tb, task, sub)
     idle = ps.sub >= num_sub
     holds_now = holds[sub]
-    cmds = [prim.idle(tb, ps, ob)] + [f(tb, row, ps, ob, holds_now)
-                                      for f in (prim.pick, prim.pull, prim.push, prim.twist, prim.door)]
+    # The primitives in kind order (expert_plan.NONE, PICK, ...); INSERT, the one with heavy box queries,
+    # only where the plan has such a row (a static choice: the tables are constants of the trace).
+    kinds = (prim.pick, prim.pull, prim.push, prim.twist, prim.door) + ((prim.insert,) if tb.has_insert else ())
+    cmds = [prim.idle(tb, ps, ob)] + [f(tb, row, ps, ob, holds_now) for f in kinds]
+    cmds = [c if c.latch.goal is not None else c._replace(latch=c.latch._replace(goal=ps.goal)) for c in cmds]
     kind = jnp.where(idle, P.NONE, row["kind"])
     cmd = jax.tree_util.tree_map(lambda *xs: jnp.select([kind == k for k in range(len(xs))], list(xs)), *cmds)
     latch = cmd.latch
@@ -103,7 +107,7 @@ def world_step_verbose(tb: prim.Tables, ps: ExpertState, raw: dict[str, jax.Arra
         timer=jnp.where(changed, 0, ps.timer + 1).astype(jnp.int32),
         cand=latch.cand.astype(jnp.int32),
         tries=jnp.where(new_sub, 0, ps.tries + retry.astype(jnp.int32)).astype(jnp.int32),
-        anchor=latch.anchor, offset=latch.offset, height=latch.height, rot=latch.rot, prev=ob.eef)
+        anchor=latch.anchor, offset=latch.offset, height=latch.height, rot=latch.rot, prev=ob.eef, goal=latch.goal)
     return action, nxt, cmd
 
 

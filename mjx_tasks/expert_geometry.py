@@ -225,3 +225,14 @@ def grasp_candidates(points: np.ndarray, grip: GripperGeometry, centre_xy: np.nd
                for k in keep):
             keep.append(c)
     return keep
+
+
+def hand_lead(pos, axis, n, half_len: float, half_width: float):
+    """How far the footprint of a top-down hand at grasp `pos` with horizontal finger axis `axis` reaches
+    past the origin of the grasped body along the horizontal unit vector `n` (all in one frame, relative
+    to the body's origin; leading axes broadcast). An item carried into a cavity under a roof can go no
+    deeper than the roof's edge minus this: the hand must stay out from under the roof. Written with
+    operators only, so numpy (plan time) and jax (run time) share it."""
+    along = (axis[..., :2] * n[..., :2]).sum(-1)
+    across = axis[..., 0] * n[..., 1] - axis[..., 1] * n[..., 0]   # (up x axis) . n
+    return (pos[..., :2] * n[..., :2]).sum(-1) + half_len * abs(along) + half_width * abs(across)

@@ -5,7 +5,9 @@ Each task's BDDL goal becomes an ordered list of sub-goals, each one manipulatio
 - PULL  a drawer open by its handle (Open atoms, and the drawer of an In region that is still closed);
 - PUSH  a drawer closed (Close of a drawer);
 - TWIST a knob by its fin (TurnOn / TurnOff);
-- DOOR  push a hinged door closed along its arc (Close of the microwave).
+- DOOR  push a hinged door closed along its arc (Close of the microwave);
+- INSERT an object into a region enclosed from above (In the microwave): a pick whose place enters the
+  cavity horizontally through its open side, then pushes the object deeper (`cavity_entry`).
 Order: prerequisites and Open / TurnOn / TurnOff first, pick-and-place next, Close last (a drawer or door
 is closed after something was put inside). Every number the primitives need - body, site and joint ids,
 grasp candidates in the object's own frame, handle points, push points, heights - is read off the model
@@ -27,12 +29,17 @@ import numpy as np
 from mjx_tasks import expert_geometry as geo
 from mjx_tasks import paths
 
-NONE, PICK, PULL, PUSH, TWIST, DOOR = range(6)
-KIND_NAMES = ("none", "pick", "pull", "push", "twist", "door")
+NONE, PICK, PULL, PUSH, TWIST, DOOR, INSERT = range(7)
+KIND_NAMES = ("none", "pick", "pull", "push", "twist", "door", "insert")
 OPS = {"lt": 0, "le": 1, "gt": 2, "ge": 3}
 TARGET_BODY, TARGET_SITE = 0, 1
 NUM_CANDIDATES = 16
+HULL_DIRECTIONS, HULL_HEIGHTS = 16, (0.3, 0.8)
 ROBOT_PREFIXES = ("robot0_", "gripper0_", "mount0_")
+# INSERT: cost per metre that the hand's footprint reaches past the item's origin toward the cavity (it
+# outweighs the grasp search's own costs: a mug held by its handle, the hand behind it, goes ~5 cm deeper
+# than one held by the rim), and the candidate pool the kept grasps are picked from by that cost.
+LEAD_COST, LEAD_POOL, LEAD_SLACK = 1.0, 48, 0.06
 
 
 @dataclass(frozen=True, eq=False)
@@ -54,6 +61,8 @@ class ExpertPlan:
     bottom: np.ndarray        # [T, S] item: world z of its lowest point minus its origin's (upright)
     top: np.ndarray           # [T, S]
     radius: np.ndarray        # [T, S] item: horizontal reach of its points from its origin
+    hull: np.ndarray          # [T, S, H, 3] item: its outline (support points in 16 horizontal directions, at
+                              # 30% and 80% of its height), body frame
     target_type: np.ndarray   # [T, S] TARGET_BODY / TARGET_SITE
     target_id: np.ndarray     # [T, S]
     target_excl: np.ndarray   # [T, S, B] boxes of the target object itself (on_object: not an obstacle)
@@ -67,6 +76,8 @@ class ExpertPlan:
     finger: np.ndarray        # [T, S, 3] PULL/PUSH: finger axis, body frame
     hinge_pos: np.ndarray     # [T, S, 3] DOOR/TWIST: joint anchor, body frame
     hinge_axis: np.ndarray    # [T, S, 3] joint axis, body frame
+    entry_dir: np.ndarray     # [T, S, 3] INSERT: horizontal direction into the cavity through its open side,
+                              # target site frame
     boxes: np.ndarray         # [B] geom ids of the scene's collision boxes (robot excluded)
     box_size: np.ndarray      # [B, 3]
     eef_site: int
@@ -130,8 +141,8 @@ def grasp_cache_dir() -> Path:
     return paths.cache_root() / "expert_grasps"
 
 
-def cached_grasps(points: np.ndarray, grip: geo.GripperGeometry, centre_xy: np.ndarray, min_span: float = 0.005
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def cached_grasps(points: np.ndarray, grip: geo.GripperGeometry, centre_xy: np.ndarray, min_span: float = 0.005,
+                  max_keep: int = 16, slack: float = 0.02) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """geo.grasp_candidates as arrays (positions [K, 3], axes [K, 3], costs [K]), memoised on disk: the
     search takes seconds per object and every env build of a scene repeats it. The key hashes the exact
     inputs, so a cached entry is always the search's own answer."""
@@ -140,11 +151,13 @@ def cached_grasps(points: np.ndarray, grip: geo.GripperGeometry, centre_xy: np.n
         h.update(np.ascontiguousarray(arr, np.float64).tobytes())
     if min_span != 0.005:  # the default stays out of the key: entries cached before it existed stay valid
         h.update(np.float64(min_span).tobytes())
+    if (max_keep, slack) != (16, 0.02):
+        h.update(np.array([max_keep, slack], np.float64).tobytes())
     path = grasp_cache_dir() / f"{h.hexdigest()}.npz"
     if path.exists():
         with np.load(path) as z:
             return z["pos"], z["axis"], z["cost"]
-    cands = geo.grasp_candidates(points, grip, centre_xy, min_span=min_span)
+    cands = geo.grasp_candidates(points, grip, centre_xy, min_span=min_span, max_keep=max_keep, slack=slack)
     pos = np.array([c.pos for c in cands]).reshape(-1, 3)
     axis = np.array([c.axis for c in cands]).reshape(-1, 3)
     cost = np.array([c.cost for c in cands], np.float64)
@@ -175,12 +188,15 @@ def _lip_grasps(pos: np.ndarray, axis: np.ndarray, centre_xy: np.ndarray) -> np.
     return pos + LIP_INSET * toward * axis - np.array([0.0, 0.0, LIP_DROP])
 
 
-def body_grasps(m, d, body: int, grip, centre_local: np.ndarray, cache: dict) -> dict[str, Any]:
+def body_grasps(m, d, body: int, grip, centre_local: np.ndarray, cache: dict,
+                lead_dir: np.ndarray | None = None) -> dict[str, Any]:
     """Grasp candidates of a body (eef positions and finger axes in its own frame) and its upright extent
-    (bottom / top / horizontal radius around its origin), cached per body and tilt."""
+    (bottom / top / horizontal radius around its origin), cached per body and tilt. With `lead_dir` (world,
+    horizontal: the way the body will be pushed into a cavity), the candidates are the NUM_CANDIDATES of a
+    wider pool whose hands trail the body furthest (least `geo.hand_lead`, at the body's current yaw)."""
     R = d.xmat[body].reshape(3, 3)
     F = _upright_frame(R)
-    key = (body, tuple(np.round(F[:, 2], 2)))
+    key = (body, tuple(np.round(F[:, 2], 2)), None if lead_dir is None else tuple(np.round(lead_dir, 3)))
     if key not in cache:
         geoms = geo.subtree_geoms(m, body)
         pts = geo.voxel_downsample(geo.box_points(m, d, geoms))
@@ -188,22 +204,87 @@ def body_grasps(m, d, body: int, grip, centre_local: np.ndarray, cache: dict) ->
         centre_xy = (F.T @ centre_local)[:2]
         dish = np.ptp(up_pts[:, 2]) < FLAT and \
             np.linalg.norm(up_pts[:, :2] - centre_xy, axis=1).max() > DISH_RADIUS * grip.half_open
-        pos, axis, cost = cached_grasps(up_pts, grip, centre_xy, LIP_SPAN if dish else 0.005)
+        pool = {} if lead_dir is None else dict(max_keep=LEAD_POOL, slack=LEAD_SLACK)
+        pos, axis, cost = cached_grasps(up_pts, grip, centre_xy, LIP_SPAN if dish else 0.005, **pool)
         if dish and len(cost):
             pos = _lip_grasps(pos, axis, centre_xy)
+        if lead_dir is not None and len(cost):
+            n_up = F.T @ (R.T @ lead_dir)
+            lead = geo.hand_lead(pos, axis, n_up, grip.hand_half_len, grip.hand_half_width)
+            keep = np.argsort(cost + LEAD_COST * lead, kind="stable")[:NUM_CANDIDATES]
+            pos, axis, cost = pos[keep], axis[keep], cost[keep]
         if not len(cost):
             name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, body)
             raise ValueError(f"no top-down grasp found for {name}")
+        bottom, top = float(up_pts[:, 2].min()), float(up_pts[:, 2].max())
+        a = np.arange(HULL_DIRECTIONS) * 2 * np.pi / HULL_DIRECTIONS
+        support = up_pts[np.argmax(up_pts[:, :2] @ np.stack([np.cos(a), np.sin(a)]), axis=0), :2]
+        hull = np.array([(x, y, bottom + f * (top - bottom)) for x, y in support for f in HULL_HEIGHTS])
         cache[key] = dict(cand_pos=list(pos @ F.T), cand_axis=list(axis @ F.T),
-                          cand_cost=list(cost), bottom=float(up_pts[:, 2].min()),
-                          top=float(up_pts[:, 2].max()), radius=float(np.linalg.norm(up_pts[:, :2], axis=1).max()))
+                          cand_cost=list(cost), bottom=bottom, top=top, hull=hull @ F.T,
+                          radius=float(np.linalg.norm(up_pts[:, :2], axis=1).max()))
     return cache[key]
+
+
+def _static_boxes(m: mujoco.MjModel, d: mujoco.MjData) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Collision boxes welded to the world, robot excluded: centres [B, 3], rotations [B, 3, 3], sizes [B, 3]."""
+    gs = [g for g in scene_boxes(m) if m.body_weldid[m.geom_bodyid[g]] == 0]
+    return d.geom_xpos[gs].copy(), d.geom_xmat[gs].reshape(-1, 3, 3).copy(), m.geom_size[gs].copy()
+
+
+def _robot_base(m: mujoco.MjModel, d: mujoco.MjData) -> np.ndarray:
+    for b in range(m.nbody):
+        if (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or "").startswith(ROBOT_PREFIXES[0]):
+            return d.xpos[b].copy()
+    raise ValueError("no robot body in the scene")
+
+
+def cavity_entry(m: mujoco.MjModel, d: mujoco.MjData, site: int, size: np.ndarray) -> np.ndarray | None:
+    """For a region enclosed from above (a microwave's cavity: a world-fixed box over it, walls around it):
+    the horizontal direction into it through its open side, in the site frame; None for a region that a
+    top-down hand reaches (no roof, or a region that moves: a drawer is pulled out from under its roof).
+    A side is open when a ray from the region's centre, at the cavity's mid height, meets no world-fixed
+    box within 15 cm beyond the region; of several open sides the one facing the robot."""
+    if m.body_weldid[m.site_bodyid[site]] != 0:
+        return None
+    c, Rs = d.site_xpos[site], d.site_xmat[site].reshape(3, 3)
+    half = np.abs(Rs @ size)
+    bc, bR, bs = _static_boxes(m, d)
+    bhalf = np.einsum("bij,bj->bi", np.abs(bR), bs)
+    over = np.all(np.abs(bc[:, :2] - c[:2]) < bhalf[:, :2], axis=1)
+    bottom, top = bc[:, 2] - bhalf[:, 2], bc[:, 2] + bhalf[:, 2]
+    roof = over & (bottom >= c[2]) & (bottom < c[2] + half[2] + 0.15)
+    if not roof.any():
+        return None
+    floor = top[over & (top <= c[2])].max(initial=c[2] - half[2])
+    z_mid = 0.5 * (floor + bottom[roof].min())
+    toward = _robot_base(m, d)[:2] - c[:2]
+    best, best_dot = None, -np.inf
+    for k in range(2):
+        axis = Rs[:, k] * np.array([1.0, 1.0, 0.0])
+        if np.linalg.norm(axis) < 0.5:   # a tilted site: no horizontal side along this axis
+            continue
+        for sign in (1.0, -1.0):
+            u = sign * axis / np.linalg.norm(axis)
+            ray = c[None, :] + np.linspace(0.0, np.abs(half) @ np.abs(u) + 0.15, 60)[:, None] * u
+            ray[:, 2] = z_mid
+            local = np.einsum("bji,pbj->pbi", bR, ray[:, None, :] - bc[None])
+            if np.any(np.all(np.abs(local) < bs[None], axis=-1)):
+                continue                 # a wall on this side
+            if u[:2] @ toward > best_dot:
+                best, best_dot = -u, u[:2] @ toward
+    return None if best is None else Rs.T @ best
 
 
 def _pick_row(m, d, grip, atom_index, atom, box_index, cache) -> dict[str, Any]:
     item = _id(m, mujoco.mjtObj.mjOBJ_BODY, atom["item"])
     geoms = geo.subtree_geoms(m, item)
-    grasps = body_grasps(m, d, item, grip, m.body_ipos[item], cache)
+    entry = None
+    if atom["kind"] == "in_site":
+        sid = _id(m, mujoco.mjtObj.mjOBJ_SITE, atom["site"])
+        entry = cavity_entry(m, d, sid, np.asarray(atom["size"], float))
+    lead_dir = None if entry is None else d.site_xmat[sid].reshape(3, 3) @ entry
+    grasps = body_grasps(m, d, item, grip, m.body_ipos[item], cache, lead_dir)
     if atom["kind"] == "on_object":
         ttype, tid = TARGET_BODY, _id(m, mujoco.mjtObj.mjOBJ_BODY, atom["support"])
         texcl, ttop, thalf = box_index(geo.subtree_geoms(m, tid)), 1.0, np.zeros(3)
@@ -216,9 +297,10 @@ def _pick_row(m, d, grip, atom_index, atom, box_index, cache) -> dict[str, Any]:
             ttop = float(np.abs(d.site_xmat[tid].reshape(3, 3) @ size)[2])
         else:                           # on_site: up to 10 cm above the region (SiteObject.under)
             ttop = float(size[2] + 0.10)
-    return _row(kind=PICK, check_atom=atom_index, body=item, excl=box_index(geoms), **grasps, target_type=ttype,
-                target_id=tid, target_excl=texcl, target_top=ttop,
-                target_half=thalf)
+    extra = {} if entry is None else dict(entry_dir=entry)
+    return _row(kind=PICK if entry is None else INSERT, check_atom=atom_index, body=item, excl=box_index(geoms),
+                **grasps, target_type=ttype, target_id=tid, target_excl=texcl, target_top=ttop, target_half=thalf,
+                **extra)
 
 
 def _joint_goal(m: mujoco.MjModel, j: int, sign: int, thr: float, margin: float) -> float:
@@ -397,7 +479,7 @@ def _measure_open_gripper(m: mujoco.MjModel, d: mujoco.MjData, robot: dict, eef_
 _DEFAULTS = dict(kind=NONE, check_atom=-1, check_jadr=0, check_op=0, check_thr=0.0, prereq=False, body=0,
                  bottom=0.0, top=0.0, radius=0.0, target_type=TARGET_BODY, target_id=0, target_top=1.0, jadr=0, jsign=1,
                  jgoal=0.0)
-_VEC = ("point", "out_dir", "finger", "hinge_pos", "hinge_axis", "target_half")
+_VEC = ("point", "out_dir", "finger", "hinge_pos", "hinge_axis", "target_half", "entry_dir")
 
 
 def _pad(rows: list[list[dict]], boxes, box_size, eef_site, home, finger_qadr, grip) -> ExpertPlan:
@@ -406,7 +488,8 @@ def _pad(rows: list[list[dict]], boxes, box_size, eef_site, home, finger_qadr, g
         k: np.full((T, S), v, np.float32 if isinstance(v, float) else (bool if isinstance(v, bool) else np.int32))
         for k, v in _DEFAULTS.items()}
     out.update({k: np.zeros((T, S, 3), np.float32) for k in _VEC})
-    out.update(excl=np.zeros((T, S, B), bool), target_excl=np.zeros((T, S, B), bool),
+    out.update(hull=np.zeros((T, S, HULL_DIRECTIONS * len(HULL_HEIGHTS), 3), np.float32),
+               excl=np.zeros((T, S, B), bool), target_excl=np.zeros((T, S, B), bool),
                cand_pos=np.zeros((T, S, K, 3), np.float32), cand_axis=np.zeros((T, S, K, 3), np.float32),
                cand_cost=np.full((T, S, K), 1e3, np.float32), cand_ok=np.zeros((T, S, K), bool))
     for t, task_rows in enumerate(rows):

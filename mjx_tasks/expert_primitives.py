@@ -3,7 +3,8 @@ to advance or restart. Pure JAX over one world (vmapped by mjx_tasks.expert).
 
 Every primitive returns a `Cmd` for the world's current phase and the values it latches (`Latch`):
 the grasp candidate chosen on entering the approach, the eef position on entering a grasp / release,
-the held object's offset and the carry height on entering the lift.
+the held object's offset and the carry height on entering the lift; INSERT also latches the targets it
+searches the scene's boxes for (`goal`: where the object goes in, where the push ends).
 
   PICK  0 approach (hover 5 cm above the grasp, gripper aligned)  1 descend  2 close  3 lift (to a carry
         height that clears every box along the way)  4 carry  5 lower (until the object is 1 cm above the
@@ -15,6 +16,12 @@ the held object's offset and the carry height on entering the lift.
   TWIST 0 approach  1 descend  2 close (on the knob's fin)  3 twist (about the joint axis)  4 release  5 retreat
   DOOR  0 pre-push (beside the door face that must advance)  1 push (a carrot 0.3 rad ahead along the
         door's arc)  2 retreat
+  INSERT (into a cavity under a roof, e.g. a microwave) 0-3 as PICK, with the grasp whose hand trails the
+        object furthest (`expert_geometry.hand_lead`)  4 carry (to the entry, in front of the opening)  5 lower (the
+        object 2 cm over the cavity floor)  6 insert (horizontally, to the deepest point where the hand
+        stays out from under the roof)  7 set down  8 release  9 rise  10 pre-push (closed fingers in front
+        of the object, low)  11 push (along the opening direction, as deep as the hand clears the roof)
+        12 back out
 """
 from __future__ import annotations
 
@@ -26,13 +33,15 @@ import numpy as np
 
 from mjx_tasks import expert_geom_jax as G
 from mjx_tasks import expert_plan as P
-from mjx_tasks.expert_geometry import GripperGeometry
+from mjx_tasks.expert_geometry import GripperGeometry, hand_lead
 
 PICK_PHASES = ("approach", "descend", "close", "lift", "carry", "lower", "release", "retreat")
 PULL_PHASES = ("pre-grasp", "insert", "close", "pull", "release", "retreat")
 PUSH_PHASES = ("pre-push", "push", "retreat")
 TWIST_PHASES = ("approach", "descend", "close", "twist", "release", "retreat")
 DOOR_PHASES = ("pre-push", "push", "retreat")
+INSERT_PHASES = ("approach", "descend", "close", "lift", "carry", "lower", "insert", "set down", "release", "rise",
+                 "pre-push", "push", "back out")
 OPEN, CLOSE = -1.0, 1.0
 HOVER = 0.05           # approach height above a grasp (m), and at least CLEAR above the object's top
 CLEAR = 0.03
@@ -43,10 +52,18 @@ TURN_IN_PLACE = 0.6    # rad: larger orientation errors are fixed before moving 
 ALIGNED = 0.15         # rad: orientation error accepted at a waypoint (the OSC keeps ~0.1 rad in some poses)
 PUSH_PITCH = np.radians(30.0)  # PUSH tilts the fingertips toward the drawer so they, not the palm, lead
 EMPTY_GAP = 0.004      # finger qpos gap under which closed fingers hold no handle / knob fin
+# INSERT: the object's bottom over the cavity floor while it goes in; the place search's depths along the
+# opening (17: 1.4 cm apart across a microwave's region) and sideways offsets (a microwave's front panel
+# juts out beside its opening: the hand, 21 cm wide, must pass beside it); how far the push may go and at
+# what fraction of the object's height the fingertips push.
+INSERT_CLEAR = 0.02
+INSERT_DEPTHS, INSERT_SIDEWAYS = 17, (0.0, -0.02, 0.02, -0.04, 0.04)
+PUSH_REACH, PUSH_HEIGHT, PUSH_SIDEWAYS = 0.25, 0.35, (0.0, -0.02, 0.02)
 DOWN = jnp.array([0.0, 0.0, -1.0])
 ROW_KEYS = ("kind", "check_atom", "check_jadr", "check_op", "check_thr", "prereq", "body", "excl", "cand_pos",
             "cand_axis", "cand_cost", "cand_ok", "bottom", "top", "radius", "target_type", "target_id", "target_top",
-            "target_excl", "target_half", "jadr", "jsign", "jgoal", "point", "out_dir", "finger", "hinge_pos", "hinge_axis")
+            "target_excl", "target_half", "jadr", "jsign", "jgoal", "point", "out_dir", "finger", "hinge_pos", "hinge_axis",
+            "entry_dir", "hull")
 
 
 class Tables(NamedTuple):
@@ -59,6 +76,8 @@ class Tables(NamedTuple):
     home: jax.Array        # [3, 3] eef rotation at the robot's init pose: of two equivalent gripper yaws
                            # the one nearer home keeps the wrist joint mid-range
     floor: float
+    envelope: jax.Array    # [E, 3] site-frame points filling the hand's outline (INSERT's roof clearance)
+    has_insert: bool       # some row is an INSERT: without one the (costly) primitive is left out of the graph
 
 
 def probe_points(g: GripperGeometry) -> np.ndarray:
@@ -77,12 +96,28 @@ def probe_points(g: GripperGeometry) -> np.ndarray:
     return p[:, :1] * g.finger_axis + p[:, 1:2] * lat - p[:, 2:3] * g.approach
 
 
+def hand_envelope(g: GripperGeometry) -> np.ndarray:
+    """Site-frame points filling the hand from the palm to 10 cm above it (the Panda hand is 9 cm tall), the
+    open fingers and the wrist above, at most 3 cm apart along the hand and 2 cm in height: unlike the
+    probes, a 2 cm roof slab cannot pass between them (boxes count 3 mm grown)."""
+    lat = np.cross(g.approach, g.finger_axis)
+    pts = [(s, l, h) for s in np.linspace(-1.0, 1.0, 8) * g.hand_half_len
+           for l in np.linspace(-1.0, 1.0, 3) * g.hand_half_width
+           for h in np.linspace(g.palm, g.palm + 0.10, 6)]
+    pts += [(sg * (g.half_open + 0.5 * g.finger_thick), l, h) for sg in (-1.0, 1.0)
+            for l in (-g.finger_half_width, g.finger_half_width) for h in (g.tip, 0.5 * (g.tip + g.palm))]
+    pts += [(s, l, g.palm + h) for s in (-0.04, 0.0, 0.04) for l in (-0.04, 0.04) for h in (0.13, 0.17)]
+    p = np.asarray(pts)
+    return p[:, :1] * g.finger_axis + p[:, 1:2] * lat - p[:, 2:3] * g.approach
+
+
 def tables(plan: P.ExpertPlan, floor: float = 0.0) -> Tables:
     arr = {k: jnp.asarray(getattr(plan, k)) for k in ROW_KEYS + ("num_sub", "boxes", "box_size", "finger_qadr")}
     g = plan.grip
     return Tables(arr, plan.eef_site, g, jnp.asarray(g.finger_axis, jnp.float32),
                   jnp.asarray(g.approach, jnp.float32), jnp.asarray(probe_points(g), jnp.float32),
-                  jnp.asarray(plan.home, jnp.float32), floor)
+                  jnp.asarray(plan.home, jnp.float32), floor, jnp.asarray(hand_envelope(g), jnp.float32),
+                  bool(np.any(plan.kind == P.INSERT)))
 
 
 def row(tb: Tables, task: jax.Array, s) -> dict:
@@ -118,6 +153,7 @@ class Latch(NamedTuple):
     offset: jax.Array
     height: jax.Array
     rot: jax.Array
+    goal: jax.Array | None = None   # None: the primitive keeps the state's (only INSERT latches one)
 
 
 class Cmd(NamedTuple):
@@ -170,10 +206,12 @@ def _stalled(ps, ob: Obs) -> jax.Array:
     return (ps.timer > 3) & (jnp.linalg.norm(ob.eef - ps.prev) < 0.0015)
 
 
-def _choose(tb: Tables, r: dict, ps, ob: Obs, xb: jax.Array, Rb: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+def _choose(tb: Tables, r: dict, ps, ob: Obs, xb: jax.Array, Rb: jax.Array, lead_dir: jax.Array | None = None
+            ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Grasp candidates in the world: (positions [K, 3], finger axes [K, 3], best index) - best by the
     plan's cost, the yaw change from the current gripper, probe points of the open hand that would sit
-    inside other boxes, and a penalty on the candidate that already failed."""
+    inside other boxes, a penalty on the candidate that already failed, and with `lead_dir` how far the
+    hand reaches past the object's origin that way (INSERT)."""
     cw = xb + r["cand_pos"] @ Rb.T
     ca = G.horizontal(r["cand_axis"] @ Rb.T)
     cur = tb.home @ tb.site_finger
@@ -184,6 +222,8 @@ def _choose(tb: Tables, r: dict, ps, ob: Obs, xb: jax.Array, Rb: jax.Array) -> t
     pen = hit.reshape(K, Q).sum(1)
     cost = r["cand_cost"] + 0.03 * (1.0 - jnp.abs(ca @ cur)) + PROBE_COST * pen + jnp.where(r["cand_ok"], 0.0, 1e3)
     cost = cost + jnp.where((jnp.arange(K) == ps.cand) & (ps.tries > 0), 0.05, 0.0)
+    if lead_dir is not None:
+        cost = cost + P.LEAD_COST * hand_lead(cw - xb, ca, lead_dir, tb.grip.hand_half_len, tb.grip.hand_half_width)
     return cw, ca, jnp.argmin(cost).astype(jnp.int32)
 
 
@@ -219,7 +259,7 @@ def _hover(tb: Tables, grasp: jax.Array, top: jax.Array) -> jax.Array:
 
 
 class _Grasp(NamedTuple):
-    """What a pick-and-place shares: the object's pose, the chosen grasp and the latches of phases 0-3."""
+    """What PICK and INSERT share: the object's pose, the chosen grasp and the latches of phases 0-3."""
     xi: jax.Array
     cand: jax.Array
     gpos: jax.Array
@@ -231,10 +271,10 @@ class _Grasp(NamedTuple):
     slip: jax.Array
 
 
-def _grasp(tb: Tables, r: dict, ps, ob: Obs) -> _Grasp:
+def _grasp(tb: Tables, r: dict, ps, ob: Obs, lead_dir: jax.Array | None = None) -> _Grasp:
     phase, entry = ps.phase, ps.timer == 0
     xi, Ri = ob.xpos[r["body"]], ob.xmat[r["body"]]
-    cw, ca, best = _choose(tb, r, ps, ob, xi, Ri)
+    cw, ca, best = _choose(tb, r, ps, ob, xi, Ri, lead_dir)
     cand = jnp.where((phase == 0) & entry, best, ps.cand)
     gpos, gaxis = cw[cand], ca[cand]
     Rg = G.grip_frame(gaxis, DOWN, tb.home, tb.site_finger, tb.site_approach)
@@ -304,6 +344,115 @@ def pick(tb: Tables, r: dict, ps, ob: Obs, holds: jax.Array) -> Cmd:
     vmax += [0.04, lower_speed, 0.02, 0.04]
     return _cmd(phase, targets, rots + [gr.held] * 4, grips, vmax, adv, fails,
                 Latch(gr.cand, anchor, gr.offset, height, gr.held))
+
+
+def _in_boxes(tb: Tables, r: dict, ob: Obs, pts: jax.Array) -> jax.Array:
+    """[..., P] points -> [...] bool: some point inside a box other than the object's own."""
+    hit = G.points_in_boxes(pts.reshape(-1, 3), ob.box_c, ob.box_R, tb.arrays["box_size"], r["excl"])
+    return hit.reshape(pts.shape[:-1]).any(-1)
+
+
+def _cavity_place(tb: Tables, r: dict, ob: Obs, n: jax.Array, gr: _Grasp, z_eef: jax.Array) -> jax.Array:
+    """Where INSERT puts the object's origin (xy): the deepest point along `n` through the target region
+    (depths from the region's far end back to beyond its near one, a little sideways too) at which the
+    hand (its held rotation, the eef `gr.offset` from the origin at height `z_eef`) and the object's
+    outline (`hull`, at its current rotation) are inside no box: the hand stays out from under the roof,
+    the object clear of the walls. None free: the shallowest."""
+    t = _target_point(r, ob)
+    lat = jnp.array([-n[1], n[0], 0.0])
+    half_n, half_l = jnp.abs(n) @ r["target_half"], jnp.abs(lat) @ r["target_half"]
+    depth = jnp.linspace(-half_n - r["radius"], half_n - 0.01, INSERT_DEPTHS)
+    side = jnp.clip(jnp.asarray(INSERT_SIDEWAYS), -half_l, half_l)
+    origin = t[:2] + depth[:, None, None] * n[:2] + side[None, :, None] * lat[:2]        # [D, W, 2]
+    z = jnp.broadcast_to(z_eef, origin.shape[:2])[..., None]
+    eef = jnp.concatenate([origin - gr.offset[:2], z], -1)
+    hand = eef[..., None, :] + tb.envelope @ gr.held.T                                    # [D, W, E, 3]
+    outline = jnp.concatenate([origin, z + gr.offset[2]], -1)[..., None, :] + r["hull"] @ ob.xmat[r["body"]].T
+    hit = _in_boxes(tb, r, ob, hand) | _in_boxes(tb, r, ob, outline)
+    score = jnp.where(hit, -jnp.inf, depth[:, None] - 0.1 * jnp.abs(side)[None, :])   # sideways: a tie-break
+    best = jnp.argmax(score.reshape(-1))
+    return jnp.where(jnp.isfinite(score.reshape(-1)[best]), origin.reshape(-1, 2)[best], origin[0, 0])
+
+
+def _push_end(tb: Tables, r: dict, ob: Obs, n: jax.Array, Rp: jax.Array, pre: jax.Array) -> jax.Array:
+    """The end of INSERT's push: from `pre` (in front of the object) along `n`, on that line or one
+    PUSH_SIDEWAYS beside it, as deep as the hand (rotation `Rp`) stays clear of every box; of the lines the
+    one that goes deepest."""
+    lat = jnp.array([-n[1], n[0], 0.0])
+    n3 = jnp.concatenate([n[:2], jnp.zeros(1)])
+    lines = pre + jnp.asarray(PUSH_SIDEWAYS)[:, None] * lat                                          # [L, 3]
+    pts = lines[:, None, :] + jnp.linspace(0.0, PUSH_REACH, 26)[None, :, None] * n3                 # [L, 26, 3]
+    free = jnp.cumprod(~_in_boxes(tb, r, ob, pts[..., None, :] + tb.envelope @ Rp.T), axis=1).astype(bool)
+    reach = free.sum(1)
+    best = jnp.argmax(reach)
+    return pts[best, jnp.maximum(reach[best] - 1, 0)]
+
+
+def insert(tb: Tables, r: dict, ps, ob: Obs, holds: jax.Array) -> Cmd:
+    g = tb.grip
+    phase, t = ps.phase, ps.timer
+    entry = t == 0
+    n = G.horizontal(ob.site_xmat[r["target_id"]] @ r["entry_dir"])
+    n3 = jnp.concatenate([n[:2], jnp.zeros(1)])
+    gr = _grasp(tb, r, ps, ob, n)
+    xi = gr.xi
+    anchor = jnp.where(entry & ((phase == 2) | (phase == 3) | (phase == 8) | (phase == 12)), ob.eef, ps.anchor)
+    held_above_bottom = -gr.offset[2] - r["bottom"]
+    target = _target_point(r, ob)
+    floor = _surface(tb, ob, r["excl"], target[:2], 0.8 * r["radius"], target[2] + r["target_top"])
+    z_in = floor + INSERT_CLEAR + held_above_bottom
+    # The two box searches run once, on entering the carry (the place) and the pre-push (the push's end),
+    # and are latched in `goal`: lax.cond skips them on the other steps (in an unbatched jit; vmapped, both
+    # branches run).
+    lat = jnp.array([-n[1], n[0], 0.0])
+    Rp = G.grip_frame(lat, DOWN, tb.home, tb.site_finger, tb.site_approach)
+    z_push = xi[2] + r["bottom"] + PUSH_HEIGHT * (r["top"] - r["bottom"]) - g.tip
+    # In front of the object, on the line the hand let go on (the release point, `anchor`), fingertips low.
+    ahead = (xi - anchor) @ n3 - r["radius"] - g.finger_half_width - 0.015
+    pre = jnp.concatenate([anchor[:2] + ahead * n[:2], z_push[None]])
+    goal = jax.lax.cond(entry & (phase == 4),
+                        lambda: jnp.concatenate([_cavity_place(tb, r, ob, n, gr, z_in), jnp.zeros(1)]),
+                        lambda: ps.goal)
+    goal = jax.lax.cond(entry & (phase == 10), lambda: _push_end(tb, r, ob, n, Rp, pre), lambda: goal)
+    # The pre-push on the line of the latched end (it may lie beside the release point).
+    pre = jnp.where(phase >= 10, goal + ((pre - goal) @ n3) * n3, pre)
+    origin = goal[:2]
+    # The entry: the object's far side behind its near side at the place, so it comes down in the open. The
+    # carry height (latched on lifting, before the place is known) clears boxes up to the region's front.
+    start = origin - (2.0 * r["radius"] + 0.02) * n[:2]
+    front = target[:2] - ((jnp.abs(n) @ r["target_half"]) + 2.0 * r["radius"] + 0.02) * n[:2]
+    height = jnp.where(entry & (phase == 3), _carry_height(tb, r, ob, gr, front), ps.height)
+    place_xy, start_xy = origin - gr.offset[:2], start - gr.offset[:2]
+    place_z = floor + 0.012 + held_above_bottom
+    # Back out, rising above the fixture (its top over the region): the next sub-goal (closing the door)
+    # starts from a pose that clears it.
+    top = _surface(tb, ob, r["excl"], target[:2], 0.8 * r["radius"])
+    back = jnp.concatenate([anchor[:2] - 0.06 * n[:2], jnp.maximum(anchor[2] + 0.04, top + 0.04)[None]])
+    rise = anchor + jnp.array([0.0, 0.0, 0.10])
+    near = lambda p, tol: jnp.linalg.norm(ob.eef - p) < tol  # noqa: E731
+    at_xy = lambda p: (jnp.linalg.norm(ob.eef[:2] - p) < 0.008) & (t >= 2)  # noqa: E731
+    push_err = G.rotation_error(Rp, ob.R)
+    targets, rots, grips, vmax, adv, fails = _grasp_phases(ps, ob, gr, anchor, height)
+    adv += [at_xy(start_xy) | (t >= 100),
+            (ob.eef[2] <= z_in + 0.004) | (_stalled(ps, ob) & (t > 3)) | (t >= 50),
+            at_xy(place_xy) | (_stalled(ps, ob) & (t > 3)) | (t >= 80),
+            (ob.eef[2] <= place_z + 0.004) | (_stalled(ps, ob) & (t > 3)) | (t >= 30),
+            t >= RELEASE_STEPS,
+            near(rise, 0.02) | (t >= 25),
+            (near(pre, 0.012) & (push_err < ALIGNED) & (t >= 2)) | (t >= 100),
+            near(goal, 0.008) | (_stalled(ps, ob) & (t > 5)) | (t >= 80),
+            near(back, 0.02) | (t >= 25)]
+    f = jnp.zeros((), bool)
+    fails += [gr.slip > 0.04] * 4 + [f] * 5
+    targets += [jnp.concatenate([start_xy, height[None]]), jnp.concatenate([start_xy, z_in[None]]),
+                jnp.concatenate([place_xy, z_in[None]]), jnp.concatenate([place_xy, place_z[None]]), anchor, rise,
+                path_target(ob.eef, pre, push_err), goal, back]
+    rots += [gr.held] * 6 + [Rp] * 3
+    grips += [CLOSE] * 4 + [OPEN] * 2 + [CLOSE] * 3
+    lower_speed = jnp.where(ob.eef[2] - z_in > 0.05, 0.05, 0.02)
+    vmax += [0.04, lower_speed, 0.02, 0.02, 0.02, 0.04, 0.05, 0.02, 0.04]
+    return _cmd(phase, targets, rots, grips, vmax, adv, fails,
+                Latch(gr.cand, anchor, gr.offset, height, gr.held, goal))
 
 
 def _joint_reached(r: dict, ob: Obs) -> jax.Array:

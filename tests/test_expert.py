@@ -13,6 +13,7 @@ import pytest
 
 from mjx_tasks import expert, expert_plan as P
 from mjx_tasks import expert_primitives as prim
+from mjx_tasks.expert_geometry import hand_lead
 from mjx_tasks.expert_cpu import CpuExpert
 
 _CACHE: dict[tuple[str, int], CpuExpert] = {}
@@ -162,6 +163,60 @@ def test_place_in_the_bottom_drawer_keeps_clear_of_the_drawer_above():
     t5 = prim._target_point(r5, ob5)
     np.testing.assert_allclose(np.asarray(prim._under_roof(r5, ob5, t5, r5["excl"])), np.asarray(t5), atol=1e-7)
 
+
+def test_insert_into_the_microwave_enters_through_its_open_front():
+    """libero_10 task 9: the microwave's cavity has a roof that a top-down hand cannot pass under, so the mug
+    goes in by INSERT: held by the grasp whose hand trails it (its handle faces the robot), carried to an
+    entry point in front of the opening, then moved in along the opening's direction to a depth where the
+    mug's origin is past the opening and the hand is still out from under the roof."""
+    ex = cpu_expert("libero_10", 9)
+    plan, tb = ex.plan, ex.tables
+    assert plan.subgoal_names(0) == ["insert", "door"]
+    raw = settled_obs(ex)
+    site, item = int(plan.target_id[0, 0]), int(plan.body[0, 0])
+    n = raw["site_xmat"][site] @ plan.entry_dir[0, 0]
+    assert abs(n[2]) < 1e-6 and abs(np.linalg.norm(n) - 1.0) < 1e-5
+    # The roof: the world-fixed box over the region's centre; its near edge along n is the opening.
+    m, d = ex.env.model, ex.env.data
+    centre = raw["site_xpos"][site]
+    roofs = [g for g in plan.boxes if m.body_weldid[m.geom_bodyid[g]] == 0
+             and np.all(np.abs(d.geom_xpos[g][:2] - centre[:2]) < m.geom_size[g][:2])
+             and d.geom_xpos[g][2] - m.geom_size[g][2] > centre[2]]
+    assert roofs, "the microwave's cavity has a roof"
+    roof = min(roofs, key=lambda g: d.geom_xpos[g][2])
+    edge = d.geom_xpos[roof] @ n - np.abs(d.geom_xmat[roof].reshape(3, 3) @ m.geom_size[roof]) @ np.abs(n)
+    # The wall test found the open side: the region's centre looks out through it, the roof's edge in front.
+    assert centre @ n > edge
+    # The first step chooses the grasp: its hand footprint trails the mug's origin.
+    _, ps, cmd = step(ex, single_state(), raw)
+    xi, Ri = raw["xpos"][item], raw["xmat"][item]
+    k = int(ps.cand)
+    grasp, axis = xi + Ri @ plan.cand_pos[0, 0, k], Ri @ plan.cand_axis[0, 0, k]
+    g = plan.grip
+    assert hand_lead(grasp - xi, axis, n, g.hand_half_len, g.hand_half_width) < 0.0
+    # Holding the mug by that grasp, entering the carry (the place is searched and latched): the entry
+    # point puts all of the mug in front of the opening.
+    held = np.asarray(cmd.rot)
+    offset = xi - grasp
+    lifted = grasp + np.array([0.0, 0.0, 0.1])
+    ps4 = single_state(phase=4, cand=k, anchor=grasp, offset=offset, height=1.2, rot=held, prev=lifted)
+    lifted_ob = with_eef(ex, raw, lifted, held)
+    lifted_ob["xpos"] = lifted_ob["xpos"].copy()
+    lifted_ob["xpos"][item] = lifted + offset
+    _, ps5, carry = step(ex, ps4, lifted_ob)
+    start = np.asarray(carry.pos) + offset
+    radius = float(plan.radius[0, 0])
+    assert start @ n + radius < edge, f"entry {start.round(3)}: the mug reaches under the roof"
+    # Insert phase: the mug's origin past the opening, no point of the hand inside the roof.
+    _, _, ins = step(ex, ps5._replace(phase=jnp.int32(6), timer=jnp.int32(5)), lifted_ob)
+    place = np.asarray(ins.pos)
+    assert abs(place[2] - np.asarray(carry.pos)[2]) > 0.05, "the carry is high, the insertion low"
+    assert (place + offset) @ n > edge + 0.005, f"place {(place + offset).round(3)} vs opening {edge:.3f}"
+    hand = place + np.asarray(tb.envelope) @ held.T
+    local = (hand - d.geom_xpos[roof]) @ d.geom_xmat[roof].reshape(3, 3)
+    assert not np.any(np.all(np.abs(local) < m.geom_size[roof], axis=1)), "the hand would be under the roof"
+    np.testing.assert_allclose((place - np.asarray(carry.pos))[:2] @ np.array([-n[1], n[0]]), 0.0, atol=1e-5)
+
 # ---- (b) short closed-loop rollouts reach the object -----------------------------------------------------
 
 def _world_grasp(ex: CpuExpert, ps, sub: int) -> np.ndarray:
@@ -257,7 +312,7 @@ def test_plans_cover_every_goal_atom_of_the_40_tasks():
     from mjx_tasks.env import _load_task
     from mjx_tasks.suites import EVAL_SUITES, get_suite
 
-    built = 0
+    built, inserts = 0, 0
     for suite in EVAL_SUITES:
         by_scene = defaultdict(list)
         for t in range(get_suite(suite).num_tasks):
@@ -278,9 +333,11 @@ def test_plans_cover_every_goal_atom_of_the_40_tasks():
                         assert kind == P.PULL and plan.prereq[i, s], label
                         continue
                     atom = atoms[checks[s]]
-                    expected = (P.PICK,) if atom["kind"] in _PLACE else _JOINT_KINDS[atom["predicate"]]
+                    expected = (P.PICK, P.INSERT) if atom["kind"] == "in_site" else \
+                        (P.PICK,) if atom["kind"] in _PLACE else _JOINT_KINDS[atom["predicate"]]
                     assert kind in expected, f"{label}: {P.KIND_NAMES[kind]} for {atom}"
-                    if kind in (P.PICK, P.TWIST):
+                    inserts += kind == P.INSERT
+                    if kind in (P.PICK, P.TWIST, P.INSERT):
                         assert plan.cand_ok[i, s].any(), f"{label}: no grasp candidate"
                         assert np.all(np.isfinite(plan.cand_pos[i, s])), label
                 # Closing comes last, after whatever goes inside.
@@ -290,3 +347,4 @@ def test_plans_cover_every_goal_atom_of_the_40_tasks():
                         assert kinds.index(closing) == n - 1, label
                 built += 1
     assert built == 40
+    assert inserts == 1, "only the microwave's region (libero_10 task 9) is enclosed from above"
