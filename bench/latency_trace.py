@@ -81,12 +81,24 @@ def summarize(trace: dict | list, calls: int, wall_ms: list[float], top: int = 2
     span = (max(float(e["ts"]) + float(e["dur"]) for e in kernels) - min(float(e["ts"]) for e in kernels)
             if kernels else 0.0)
     per = lambda us: us / 1e3 / max(calls, 1)  # noqa: E731  (us over all calls -> ms per call)
+    # Host dispatch: from each jitted call's start on the host to the first kernel it launches (argument
+    # handling, buffer set-up, launch); the device is idle for that long in a batch-1 loop.
+    starts, end = [], float("-inf")
+    for e in sorted((e for e in host if e["name"].startswith("PjitFunction")), key=lambda e: float(e["ts"])):
+        if float(e["ts"]) >= end:  # an event nested in the previous one is the same call
+            starts.append(float(e["ts"]))
+            end = float(e["ts"]) + float(e["dur"])
+    kstarts = sorted(float(e["ts"]) for e in kernels)
+    delays = [next((k for k in kstarts if k >= t), t) - t for t in starts] if kstarts else []
+    parse_us = sum(float(e["dur"]) for e in host if e["name"] == "ParseArguments")
     return {
         "calls": calls, "wall_ms_mean": sum(wall_ms) / len(wall_ms) if wall_ms else None,
         "device_events": len(kernels), "host_events": len(host),
         "kernels_per_call": len(kernels) / max(calls, 1),
         "device_busy_ms_per_call": per(busy), "device_span_ms_per_call": per(span),
         "kernel_sum_ms_per_call": per(sum(by_kind.values())),
+        "host_to_first_kernel_ms": sum(delays) / len(delays) / 1e3 if delays else None,
+        "parse_arguments_ms_per_call": per(parse_us),
         "by_kind_ms_per_call": {k: round(per(v), 4) for k, v in by_kind.most_common()},
         "top_kernels_ms_per_call": [[n, round(per(v), 4)] for n, v in by_name.most_common(top)],
         "top_hlo_ops_ms_per_call": [[n, round(per(v), 4)] for n, v in by_op.most_common(top)],
@@ -102,22 +114,22 @@ def load_perfetto(log_dir: str) -> tuple[dict | list, str]:
 
 
 def trace_act(substrate: str, scale: str, dtype: str, calls: int, warmup: int, log_dir: str,
-              attn_impl: str = "auto", scan_layers: bool | None = None, fuse: bool = False
-              ) -> tuple[dict | list, list[float], str]:
+              attn_impl: str = "auto", layout: str = "unfused") -> tuple[dict | list, list[float], str]:
     import jax
 
     from effvla_jax import latency, policy, scales
 
-    cfg = latency.prepare(scales.make_config(substrate, scale), dtype, attn_impl, scan_layers)
-    params = latency.random_params(cfg)
-    if fuse:
-        params = policy.fuse_projections(params)
+    fuse, scan, stack = latency.LAYOUTS[layout]
+    cfg = latency.prepare(scales.make_config(substrate, scale), dtype, attn_impl, scan)
+    params = latency.inference_params(latency.random_params(cfg), cfg, fuse, stack)
+    print("latency_trace: weights ready, compiling", file=sys.stderr, flush=True)
     obs = latency.latency_obs(cfg)
     key = jax.random.PRNGKey(0)
     act = jax.jit(policy.act, static_argnums=1)
     for _ in range(max(warmup, 1)):  # compile + warm up outside the trace
         jax.block_until_ready(act(params, cfg, obs, key))
     wall = []
+    print("latency_trace: compiled, tracing", file=sys.stderr, flush=True)
     with jax.profiler.trace(log_dir, create_perfetto_trace=True):
         for _ in range(calls):
             t0 = time.perf_counter()
@@ -135,8 +147,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--calls", type=int, default=5)
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--attn-impl", default="auto")
-    ap.add_argument("--scan-layers", action="store_true")
-    ap.add_argument("--fuse-projections", action="store_true")
+    ap.add_argument("--layout", default="unfused", help="param layout (effvla_jax.latency.LAYOUTS): unfused, "
+                    "fused, scan, fused_scan, packed")
     ap.add_argument("--tag", default=None, help="label stored in the record (e.g. the XLA flags tried)")
     ap.add_argument("--trace-dir", default=None, help="where to keep the perfetto trace (default: not kept)")
     ap.add_argument("--out", default=None, help="append the summary as one JSON line to this file")
@@ -146,24 +158,26 @@ def main(argv: list[str] | None = None) -> dict:
     import jax
 
     from effvla_jax import latency
+    if a.layout not in latency.LAYOUTS:
+        raise SystemExit(f"latency_trace: unknown --layout {a.layout!r}; known: {', '.join(latency.LAYOUTS)}")
     log_dir = tempfile.mkdtemp(prefix="latency_trace_")
     try:
         trace, wall, path = trace_act(a.substrate, a.scale, a.dtype, a.calls, a.warmup, log_dir, a.attn_impl,
-                                      a.scan_layers or None, a.fuse_projections)
+                                      a.layout)
         summary = summarize(trace, a.calls, wall)
         if a.trace_dir:
             os.makedirs(a.trace_dir, exist_ok=True)
-            name = f"{a.substrate}_{a.scale.replace('/', '')}_{a.tag or 'default'}.json.gz"
+            name = f"{a.substrate}_{a.scale.replace('/', '')}_{a.layout}_{a.tag or 'default'}.json.gz"
             shutil.copy(path, os.path.join(a.trace_dir, name))
     finally:
         shutil.rmtree(log_dir, ignore_errors=True)
     rec = latency.record({"substrate": a.substrate, "scale": a.scale, "dtype": a.dtype,
-                          "attn_impl": a.attn_impl, "scan_layers": a.scan_layers, "fused": a.fuse_projections,
-                          **summary},
+                          "attn_impl": a.attn_impl, "layout": a.layout, **summary},
                          "python bench/latency_trace.py " + " ".join(sys.argv[1:] if argv is None else argv), a.tag)
     print(f"{a.substrate} {a.scale} on {jax.devices()[0].device_kind}: wall {summary['wall_ms_mean']:.2f} ms/call, "
           f"device busy {summary['device_busy_ms_per_call']:.2f} ms/call over {summary['kernels_per_call']:.0f} "
-          f"kernels; by kind {summary['by_kind_ms_per_call']}")
+          f"kernels; by kind {summary['by_kind_ms_per_call']}; host call -> first kernel "
+          f"{summary['host_to_first_kernel_ms'] if summary['host_to_first_kernel_ms'] is not None else float('nan'):.2f} ms")
     for n, ms in summary["top_kernels_ms_per_call"][:12]:
         print(f"  {ms:8.3f} ms  {n}")
     if a.out:

@@ -1,8 +1,8 @@
 """GPU: what compiler settings buy for EffVLA l/l/l latency (one subprocess per variant, since XLA
 flags are read once at backend start). Each variant appends records tagged with its name to --out.
 
-  python bench/latency_variants.py --out bench/results/latency.jsonl          # ~1 min per variant
-  python bench/latency_variants.py --only default,graphs --runs 5 --scale tiny  # CPU smoke
+  python bench/latency_variants.py --only layouts,dsf --runs 30 --out bench/results/latency.jsonl
+  python bench/latency_variants.py --only layouts,graphs --runs 5 --scale tiny  # CPU smoke
 """
 from __future__ import annotations
 
@@ -14,23 +14,25 @@ import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-# name -> (extra XLA flags, extra latency CLI args). Why each is tried:
+# name -> (extra XLA flags, extra latency CLI args). Param layouts (effvla_jax.latency.LAYOUTS) share one
+# process, and one set of random weights, per flag set. Why each is tried (H200, 2026-12-16: unfused 15.98 ms,
+# fused 12.81 ms, of which ~3.9 ms is host dispatch before the first kernel, for ~620 argument arrays):
 VARIANTS = {
+    # The layouts: unfused (~930 arrays per call), fused q/k/v + gate/up (~620), packed = fused with
+    # the vision and LM layers stacked per weight kind (~70, unrolled over static slices), fused_scan.
+    "layouts": ("", ["--layouts", "unfused,fused,packed,fused_scan"]),
     "default": ("", []),
-    # ~1000 kernels per act at batch 1: launch overhead is a few ms; CUDA graphs replay them in one go.
+    # CUDA graphs for everything (XLA already launches the fusions as one graph by default).
     "graphs": ("--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL "
-               "--xla_gpu_graph_min_graph_size=1", []),
-    "no_graphs": ("--xla_gpu_enable_command_buffer=", []),
+               "--xla_gpu_graph_min_graph_size=1", ["--layouts", "fused,packed"]),
+    "no_graphs": ("--xla_gpu_enable_command_buffer=", ["--layouts", "fused"]),
     # cuBLAS for every GEMM instead of Triton-generated ones.
-    "no_triton_gemm": ("--xla_gpu_enable_triton_gemm=false", []),
-    # A scanned layer stack: one compiled layer body, less code, but a loop and no cross-layer fusion.
-    "scan": ("", ["--scan-layers"]),
+    "no_triton_gemm": ("--xla_gpu_enable_triton_gemm=false", ["--layouts", "fused"]),
+    # Stacked weights are read through slices (static in packed, dynamic in a scan); unless fused into
+    # the GEMM, each slice is a copy of that layer's weights. Dynamic-slice fusion lets cuBLAS read in place.
+    "dsf": ("--xla_gpu_enable_dynamic_slice_fusion=true", ["--layouts", "packed,fused_scan"]),
     # The einsum attention instead of cuDNN's fused kernel.
-    "xla_attn": ("", ["--attn-impl", "xla"]),
-    # q/k/v and gate/up as one GEMM each (policy.fuse_projections): fewer, wider GEMMs; with graphs.
-    "fused": ("", ["--fuse-projections"]),
-    "fused_graphs": ("--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL "
-                     "--xla_gpu_graph_min_graph_size=1", ["--fuse-projections"]),
+    "xla_attn": ("", ["--attn-impl", "xla", "--layouts", "fused"]),
 }
 
 
@@ -42,6 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", type=int, default=50)
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--timeout", type=float, default=240, help="seconds per variant")
+    ap.add_argument("--prefix", action="store_true", help="also time the V+L prefix alone in each variant")
     ap.add_argument("--out", default=os.path.join(ROOT, "bench", "results", "latency.jsonl"))
     a = ap.parse_args(argv)
     names = [n for n in a.only.split(",") if n]
@@ -54,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
         env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " " + flags).strip())
         cmd = [sys.executable, os.path.join(ROOT, "eval.py"), "latency", "--substrate", a.substrate,
                "--scale", a.scale, "--dtype", "bf16", "--runs", str(a.runs), "--warmup", str(a.warmup),
-               "--prefix", "--tag", name, "--out", a.out, *extra]
+               *(["--prefix"] if a.prefix else []), "--tag", name, "--out", a.out, *extra]
         t0 = time.time()
         print(f"=== variant {name}: XLA_FLAGS={env['XLA_FLAGS']!r} {' '.join(extra)}", flush=True)
         try:

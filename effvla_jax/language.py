@@ -270,7 +270,9 @@ def forward_all(params: Params, cfg: LanguageConfig, embeds: jax.Array, position
     positions = jnp.asarray(positions)
     mask = jnp.asarray(mask, bool)
     layers = params["layers"]
-    pre_stacked = isinstance(layers, dict)  # from stack_layers: scan without re-stacking per call
+    # From stack_layers: one array per weight kind (few arguments per call); scanned with scan_layers,
+    # else unrolled over static slices.
+    pre_stacked = isinstance(layers, dict)
     n = jax.tree.leaves(layers)[0].shape[0] if pre_stacked else len(layers)
     if n != cfg.num_layers:
         raise ValueError(f"language.forward: params have {n} layers, config says {cfg.num_layers}")
@@ -278,7 +280,7 @@ def forward_all(params: Params, cfg: LanguageConfig, embeds: jax.Array, position
         raise ValueError(f"language.forward: cache has {len(cache)} layers, model has {n}")
     _check_inputs(cfg, embeds, positions, mask, 0 if cache is None else cache[0][0].shape[1])
     x = embeds
-    if cfg.scan_layers or pre_stacked:
+    if cfg.scan_layers:
         stacked = layers if pre_stacked else jax.tree.map(lambda *xs: jnp.stack(xs), *layers)
         xs = (stacked, None if cache is None else jax.tree.map(lambda *c: jnp.stack(c), *cache))
 
@@ -292,7 +294,8 @@ def forward_all(params: Params, cfg: LanguageConfig, embeds: jax.Array, position
         layer_outs = tuple(outs[i] for i in range(n))
     else:
         kv_list, out_list = [], []
-        for i, layer in enumerate(layers):
+        for i in range(n):
+            layer = jax.tree.map(lambda w: w[i], layers) if pre_stacked else layers[i]
             x, kv = decoder_layer(layer, cfg, x, positions, mask, None if cache is None else cache[i])
             kv_list.append(kv)
             out_list.append(x)
@@ -315,8 +318,8 @@ def forward(params: Params, cfg: LanguageConfig, embeds: jax.Array, positions: j
 
 
 def stack_layers(params: Params) -> Params:
-    """Copy of params with 'layers' stacked into one dict of [num_layers, ...] arrays; forward
-    then scans over it directly (saves the per-call stack when latency matters)."""
+    """Copy of params with 'layers' stacked into one dict of [num_layers, ...] arrays: a call then
+    hands over one array per weight kind instead of one per layer, and a scan needs no per-call stack."""
     layers = params["layers"]
     if isinstance(layers, dict):
         return params
@@ -326,8 +329,8 @@ def stack_layers(params: Params) -> Params:
 def _concat_linears(ps: list[Params]) -> Params:
     out = {"kernel": jnp.concatenate([p["kernel"] for p in ps], axis=-1)}
     if any("bias" in p for p in ps):
-        out["bias"] = jnp.concatenate([p["bias"] if "bias" in p else jnp.zeros(p["kernel"].shape[-1:],
-                                                                                 p["kernel"].dtype) for p in ps], -1)
+        out["bias"] = jnp.concatenate([p["bias"] if "bias" in p else jnp.zeros(
+            p["kernel"].shape[:-2] + p["kernel"].shape[-1:], p["kernel"].dtype) for p in ps], -1)
     return out
 
 

@@ -73,6 +73,21 @@ def random_params(cfg: policy.PolicyConfig, seed: int = 0) -> policy.Params:
     return jax.jit(policy.create, static_argnums=1)(key, cfg)
 
 
+def inference_params(params: policy.Params, cfg: policy.PolicyConfig, fuse: bool, stack: bool = False
+                     ) -> policy.Params:
+    """The layout timed: optionally fused projections (policy.fuse_projections); `stack`: vision and LM
+    layers stacked per weight kind (policy.stack_layers: ~70 arrays per call instead of ~900); with
+    scan_layers the LM layers are stacked once here, so the scan does not re-stack (copy) every weight
+    inside each call."""
+    if fuse:
+        params = policy.fuse_projections(params)
+    if stack:
+        params = policy.stack_layers(params)
+    if cfg.language.scan_layers:
+        params = {**params, "language": language.stack_layers(params["language"])}
+    return params
+
+
 def latency_obs(cfg: policy.PolicyConfig, batch: int = 1, seed: int = 0) -> dict[str, jax.Array]:
     """A pre-tokenized observation with every instruction token valid (the full 512 + 48 prefix)."""
     obs = policy.fake_obs(cfg, batch, jax.random.PRNGKey(seed))
@@ -102,13 +117,14 @@ def _summary(times: list[float]) -> dict[str, float]:
 
 def profile(cfg: policy.PolicyConfig, dtype: str = "bfloat16", runs: int = 100, warmup: int = 10,
             *, attn_impl: str = "auto", scan_layers: bool | None = None,
-            head_attn_impl: str | None = None, seed: int = 0, fuse: bool = False) -> dict:
+            head_attn_impl: str | None = None, seed: int = 0, fuse: bool = False, stack: bool = False,
+            base_params: policy.Params | None = None) -> dict:
     """Latency of `policy.act` at batch 1 (see the module docstring); `fuse`: with the fused-projection
-    inference layout (policy.fuse_projections)."""
+    inference layout (policy.fuse_projections); `base_params`: reuse these random params (unfused,
+    unstacked, cfg.param_dtype) instead of drawing new ones, to time several layouts in one process."""
     cfg = prepare(cfg, dtype, attn_impl, scan_layers, head_attn_impl)
-    params = random_params(cfg, seed)
-    if fuse:
-        params = policy.fuse_projections(params)
+    raw = random_params(cfg, seed) if base_params is None else base_params
+    params = inference_params(raw, cfg, fuse, stack)
     jax.block_until_ready(params)
     obs = latency_obs(cfg, 1, seed)
     key = jax.random.PRNGKey(seed)
@@ -116,7 +132,11 @@ def profile(cfg: policy.PolicyConfig, dtype: str = "bfloat16", runs: int = 100, 
     t0 = time.perf_counter()
     out = jax.block_until_ready(act(params, cfg, obs, key))
     compile_s = time.perf_counter() - t0
-    flops = compiled_flops(act, params, cfg, obs, key)
+    # Counted on the unrolled program: XLA's analysis counts a loop body once, not once per layer.
+    flat = dataclasses.replace(cfg, language=dataclasses.replace(cfg.language, scan_layers=False))
+    flops = program_flops(jax.jit(policy.act, static_argnums=1),
+                          jax.eval_shape(lambda p: inference_params(p, flat, fuse, stack), raw), flat, obs, key)
+    del raw
     times, out = time_fn(lambda: act(params, cfg, obs, key), runs, warmup)
     chunk, aux = out
     if chunk.shape != (1, cfg.chunk, cfg.action_dim) or not bool(jnp.all(jnp.isfinite(chunk))):
@@ -125,7 +145,9 @@ def profile(cfg: policy.PolicyConfig, dtype: str = "bfloat16", runs: int = 100, 
            **_summary(times), "params": policy.count_params(params), "runs": runs, "warmup": warmup,
            "compile_s": compile_s, "attn_impl": cfg.language.attn_impl,
            "head_attn_impl": cfg.head.attn_impl or cfg.language.attn_impl,
-           "scan_layers": cfg.language.scan_layers, "fused": fuse, "batch": 1, "chunk": cfg.chunk, "flops": flops}
+           "scan_layers": cfg.language.scan_layers, "fused": fuse, "stacked": stack,
+           "layout": {v: k for k, v in LAYOUTS.items()}[(fuse, cfg.language.scan_layers, stack)],
+           "batch": 1, "chunk": cfg.chunk, "flops": flops}
     if flops:
         res["tflop_per_s"] = flops / (res["mean_ms"] * 1e-3) / 1e12
     if "decode_steps" in aux:
@@ -133,11 +155,14 @@ def profile(cfg: policy.PolicyConfig, dtype: str = "bfloat16", runs: int = 100, 
     return res
 
 
-def compiled_flops(fn, *args) -> float | None:
-    """FLOPs of one call as XLA's cost analysis counts them (None where the backend gives none);
-    with the mean time this gives the achieved TFLOP/s, i.e. how far a cell is from compute-bound."""
+def program_flops(fn, *args) -> float | None:
+    """FLOPs of one call as XLA's cost analysis counts them on the lowered (pre-optimization) HLO, where
+    every dot is still a dot (None where the backend gives none). The compiled module's analysis is not
+    used: on GPU it misses the GEMMs that became cuBLAS custom calls (it counted 0.26 of 3.57 TFLOP for
+    EffVLA l/l/l). A loop body counts once (FAST's decode loop: one step). With the mean time this gives
+    the achieved TFLOP/s."""
     try:
-        cost = fn.lower(*args).compile().cost_analysis()
+        cost = fn.lower(*args).cost_analysis()
         cost = cost[0] if isinstance(cost, (list, tuple)) else cost
         return float(cost.get("flops")) if cost and cost.get("flops") else None
     except Exception:  # cost analysis is best-effort diagnostics, never a reason to fail a timing
@@ -161,9 +186,7 @@ def profile_prefix(cfg: policy.PolicyConfig, dtype: str = "bfloat16", runs: int 
     use_cache=True); "scalar": the same computation reduced to one number."""
     cfg = prepare(dataclasses.replace(cfg, proprio_dim=0), dtype, attn_impl, scan_layers)
     params = random_params(cfg, seed)
-    params = {k: v for k, v in params.items() if k != "head"}
-    if fuse:
-        params = policy.fuse_projections(params)
+    params = inference_params({k: v for k, v in params.items() if k != "head"}, cfg, fuse)
     obs = latency_obs(cfg, 1, seed)
     def reduced(params, cfg, obs):
         # The same work with one scalar out: if this is much faster, the cost is in the outputs.
@@ -175,7 +198,7 @@ def profile_prefix(cfg: policy.PolicyConfig, dtype: str = "bfloat16", runs: int 
     t0 = time.perf_counter()
     jax.block_until_ready(fn(params, cfg, obs))
     compile_s = time.perf_counter() - t0
-    flops = compiled_flops(fn, params, cfg, obs)
+    flops = program_flops(fn, params, cfg, obs)
     times, _ = time_fn(lambda: fn(params, cfg, obs), runs, warmup)
     res = {"substrate": "prefix", "scale": cfg.scale, "dtype": cfg.compute_dtype, "impl": "jax",
            **_summary(times), "params": policy.count_params(params), "runs": runs, "warmup": warmup,
@@ -188,6 +211,19 @@ def profile_prefix(cfg: policy.PolicyConfig, dtype: str = "bfloat16", runs: int 
 
 
 # ----------------------------------------------------------------------------- records / CLI
+
+# name -> (fuse_projections, scan_layers, stack_layers): the parameter layouts `profile` can time.
+LAYOUTS = {"unfused": (False, False, False), "fused": (True, False, False), "scan": (False, True, False),
+           "fused_scan": (True, True, False), "packed": (True, False, True)}
+
+
+def parse_layouts(text: str) -> list[tuple[bool, bool, bool]]:
+    names = [n for n in text.split(",") if n]
+    bad = [n for n in names if n not in LAYOUTS]
+    if bad or not names:
+        raise SystemExit(f"latency: unknown layout(s) {bad or text!r}; known: {', '.join(LAYOUTS)}")
+    return [LAYOUTS[n] for n in names]
+
 
 def git_commit() -> str:
     try:
@@ -218,7 +254,8 @@ def format_table(results: list[dict]) -> str:
            f"{'params':>9} {'compile s':>9}"
     lines = [head, "-" * len(head)]
     for r in results:
-        lines.append(f"{r['substrate']:<12} {r['scale']:<8} {r['dtype']:<9} {r['impl']:<14} "
+        impl = r["impl"] + (f"/{r['layout']}" if r.get("layout", "unfused") != "unfused" else "")
+        lines.append(f"{r['substrate']:<12} {r['scale']:<8} {r['dtype']:<9} {impl:<14} "
                      f"{r['mean_ms']:>9.2f} {r['std_ms']:>8.2f} {r['params'] / 1e6:>8.1f}M "
                      f"{r.get('compile_s', float('nan')):>9.1f}")
     return "\n".join(lines)
@@ -249,6 +286,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--prefix", action="store_true", help="also time the V+L prefix alone")
     ap.add_argument("--fuse-projections", action="store_true",
                     help="fused q/k/v and gate/up GEMMs (policy.fuse_projections), the inference layout")
+    ap.add_argument("--layouts", default=None,
+                    help=f"comma-separated param layouts timed on the same random weights in one process, of "
+                         f"{', '.join(LAYOUTS)} (overrides --fuse-projections / --scan-layers)")
     ap.add_argument("--out", help="append one JSON line per measurement to this file")
     ap.add_argument("--tag", default=None, help="label stored in every record (e.g. the XLA flags tried)")
     return ap
@@ -260,14 +300,18 @@ def main(argv: list[str] | None = None, command: str | None = None) -> list[dict
     args = build_parser().parse_args(argv)
     command = command or "python eval.py latency " + " ".join(argv)
     todo = cells(args)
+    layouts = parse_layouts(args.layouts) if args.layouts else [(args.fuse_projections, args.scan_layers, False)]
     results = []
     for sub, scale in todo:
         cfg = scales.make_config(sub, scale)
-        r = profile(cfg, args.dtype, args.runs, args.warmup, attn_impl=args.attn_impl,
-                    scan_layers=args.scan_layers or None, head_attn_impl=args.head_attn_impl,
-                    fuse=args.fuse_projections)
-        results.append(record(r, command, args.tag))
-        print(format_table(results[-1:]).splitlines()[-1], flush=True)
+        base = None if len(layouts) == 1 else random_params(prepare(cfg, args.dtype), 0)
+        for fuse, scan, stack in layouts:
+            r = profile(cfg, args.dtype, args.runs, args.warmup, attn_impl=args.attn_impl,
+                        scan_layers=scan or None, head_attn_impl=args.head_attn_impl, fuse=fuse, stack=stack,
+                        base_params=base)
+            results.append(record(r, command, args.tag))
+            print(format_table(results[-1:]).splitlines()[-1], flush=True)
+        del base
     if args.prefix:
         scale = todo[0][1] if args.scale in scales.OURS else "l/l/l"
         for outputs in ("kv", "scalar"):

@@ -222,6 +222,14 @@ def fuse_projections(params: Params) -> Params:
     return out
 
 
+def stack_layers(params: Params) -> Params:
+    """Inference layout: the vision and LM layers stacked per weight kind (vision.stack_layers,
+    language.stack_layers), so a call hands over ~70 arrays instead of ~900 at l/l/l; `act` gives the
+    same chunk. Apply after fuse_projections."""
+    return {**params, "vision": vision.stack_layers(params["vision"]),
+            "language": language.stack_layers(params["language"])}
+
+
 def count_params(tree: Any) -> int:
     """Number of scalars in a param tree (arrays or ShapeDtypeStructs)."""
     return int(sum(int(np.prod(x.shape)) for x in jax.tree.leaves(tree)))

@@ -190,13 +190,24 @@ def _encode(params: Params, cfg: VisionConfig, x: jax.Array, key_valid: jax.Arra
     # Padding masks keys only (as HF's _prepare_4d_attention_mask): padded queries still compute.
     mask = jnp.broadcast_to(key_valid[:, None, :], (x.shape[0], x.shape[1], x.shape[1]))
     layers = params["encoder"]["layers"]
-    if len(layers) != cfg.num_layers:
-        raise ValueError(f"vision: params have {len(layers)} layers, config says {cfg.num_layers}")
-    for layer in layers:
-        x = _encoder_layer(layer, cfg, x, mask)
+    stacked = isinstance(layers, dict)  # stack_layers: unrolled over static slices
+    n = jax.tree.leaves(layers)[0].shape[0] if stacked else len(layers)
+    if n != cfg.num_layers:
+        raise ValueError(f"vision: params have {n} layers, config says {cfg.num_layers}")
+    for i in range(n):
+        x = _encoder_layer(jax.tree.map(lambda w: w[i], layers) if stacked else layers[i], cfg, x, mask)
     x = layer_norm(params["post_layernorm"], x, cfg.layer_norm_eps)
     pooled = _map_head(params["head"], cfg, x, key_valid) if cfg.use_head else None
     return x, pooled
+
+
+def stack_layers(params: Params) -> Params:
+    """Copy of params with the encoder layers stacked into one dict of [num_layers, ...] arrays (one
+    argument per weight kind instead of per layer: less per-call dispatch work)."""
+    layers = params["encoder"]["layers"]
+    if isinstance(layers, dict):
+        return params
+    return {**params, "encoder": {**params["encoder"], "layers": jax.tree.map(lambda *xs: jnp.stack(xs), *layers)}}
 
 
 def fuse_projections(params: Params) -> Params:
@@ -211,6 +222,8 @@ def fuse_projections(params: Params) -> Params:
         return {**layer, "self_attn": {"qkv_proj": qkv, "out_proj": a["out_proj"]}}
 
     enc = params["encoder"]
+    if isinstance(enc["layers"], dict):
+        raise ValueError("vision.fuse_projections: fuse before stack_layers")
     return {**params, "encoder": {**enc, "layers": [fuse(layer) for layer in enc["layers"]]}}
 
 

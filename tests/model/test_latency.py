@@ -26,6 +26,10 @@ def test_profile_tiny_effvla():
     assert 0 < r["min_ms"] <= r["mean_ms"] and np.isfinite(r["std_ms"]) and r["std_ms"] >= 0
     shapes = jax.eval_shape(lambda k: policy.create(k, cfg), jax.random.PRNGKey(0))
     assert r["params"] == policy.count_params(shapes)
+    # Every LM layer weight meets every prefix token (2 FLOPs per multiply-add): a floor the count
+    # must clear, and would not if the analysis skipped the dots (as the compiled GPU module's does).
+    prefix = cfg.num_vision_tokens + cfg.max_text_tokens
+    assert r["flops"] >= 2 * policy.count_params(shapes["language"]["layers"]) * prefix
 
 
 def test_cli_fast_bf16_writes_records(tmp_path, capsys):
@@ -87,9 +91,14 @@ def test_trace_summary_on_a_constructed_gpu_trace():
                                    "args": {"correlation_id": 1, "hlo_op": op}}
     events = meta + [k("sm90_xmma_gemm_bf16", 0, 10, "dot.1"), k("fusion_3", 5, 10, "fusion.3"),   # overlap 5
                      k("cudnn_fmha_fwd", 30, 4, "custom-call.2"), k("sm90_xmma_gemm_bf16", 40, 6, "dot.7"),
-                     {"ph": "X", "pid": cpu, "tid": 2, "ts": 0, "dur": 50, "name": "PjitFunction(act)"}]
+                     {"ph": "X", "pid": cpu, "tid": 2, "ts": -3, "dur": 25, "name": "PjitFunction(act)"},
+                     {"ph": "X", "pid": cpu, "tid": 2, "ts": -2, "dur": 24, "name": "PjitFunction(act)"},  # nested
+                     {"ph": "X", "pid": cpu, "tid": 2, "ts": -2, "dur": 1.5, "name": "ParseArguments"},
+                     {"ph": "X", "pid": cpu, "tid": 2, "ts": 26, "dur": 30, "name": "PjitFunction(act)"}]
     s = lt.summarize({"traceEvents": events}, calls=2, wall_ms=[0.1, 0.3])
-    assert s["device_events"] == 4 and s["host_events"] == 1 and s["kernels_per_call"] == 2
+    assert s["device_events"] == 4 and s["host_events"] == 4 and s["kernels_per_call"] == 2
+    assert s["host_to_first_kernel_ms"] == pytest.approx((3 + 4) / 2 / 1e3)   # call starts -3 and 26
+    assert s["parse_arguments_ms_per_call"] == pytest.approx(1.5 / 1e3 / 2)
     assert s["device_busy_ms_per_call"] == pytest.approx((15 + 4 + 6) / 1e3 / 2)   # union, not the sum
     assert s["kernel_sum_ms_per_call"] == pytest.approx(30 / 1e3 / 2)
     assert s["device_span_ms_per_call"] == pytest.approx(46 / 1e3 / 2)
@@ -105,4 +114,15 @@ def test_trace_cli_on_cpu_writes_a_record(tmp_path):
                    "--trace-dir", str(tmp_path / "traces")])
     assert json.loads(out.read_text()) == rec and rec["calls"] == 2 and rec["wall_ms_mean"] > 0
     assert rec["host_events"] > 0 and rec["device_events"] == 0          # CPU: no CUPTI kernels
-    assert (tmp_path / "traces" / "effvla_tiny_default.json.gz").exists()
+    assert (tmp_path / "traces" / "effvla_tiny_unfused_default.json.gz").exists()
+
+
+def test_cli_layouts_time_one_set_of_weights(tmp_path):
+    out = tmp_path / "lat.jsonl"
+    recs = latency.main(["--substrate", "effvla", "--scale", "tiny", "--runs", "2", "--warmup", "1",
+                         "--layouts", "unfused,fused_scan", "--out", str(out)])
+    assert [r["layout"] for r in recs] == ["unfused", "fused_scan"]
+    assert recs[1]["fused"] and recs[1]["scan_layers"] and not recs[0]["fused"]
+    assert recs[0]["params"] == recs[1]["params"] and recs[0]["flops"] == pytest.approx(recs[1]["flops"], rel=0.05)
+    with pytest.raises(SystemExit, match="unknown layout"):
+        latency.main(["--substrate", "effvla", "--scale", "tiny", "--layouts", "fused,bogus"])

@@ -203,3 +203,11 @@ def test_fused_projections_give_the_same_chunk(sub):
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=2e-5)
     np.testing.assert_allclose(float(la), float(lb), rtol=2e-5)
     assert policy.fuse_projections(fused)["language"]["layers"][0] == fused["language"]["layers"][0]  # idempotent
+    packed = policy.stack_layers(fused)                      # one array per weight kind: few call arguments
+    assert isinstance(packed["language"]["layers"], dict) and isinstance(packed["vision"]["encoder"]["layers"], dict)
+    assert len(jax.tree.leaves(packed["language"]["layers"])) == len(jax.tree.leaves(lm0))   # not x depth
+    assert len(jax.tree.leaves(packed["vision"]["encoder"]["layers"])) == len(jax.tree.leaves(v0))
+    assert policy.count_params(packed) == policy.count_params(params)
+    (c, _), (lc, _) = fn(packed, batch, KEY(0))
+    np.testing.assert_allclose(np.asarray(a), np.asarray(c), atol=2e-5)
+    np.testing.assert_allclose(float(la), float(lc), rtol=2e-5)
