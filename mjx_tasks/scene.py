@@ -40,6 +40,7 @@ class SceneEdits:
     render_faces: int | None = 2000
     texture_size: int | None = 256
     filter_fixture_contacts: bool = True
+    stub_unused_meshes: bool = True    # meshes no geom uses (object scenes carry a 180k-vertex room) -> 4 vertices
     # Additions for LIBERO-Plus perturbations (perturbations/background.py, perturbations/layout.py):
     background_pool: bool = False      # table / wall / floor material pool, selected per world by geom_matid
     distractors: int = 0               # extra LIBERO objects parked off the table, moved in per world
@@ -54,7 +55,7 @@ class SceneEdits:
         return hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:8]
 
 
-RAW = SceneEdits(render_faces=None, texture_size=None, filter_fixture_contacts=False)
+RAW = SceneEdits(render_faces=None, texture_size=None, filter_fixture_contacts=False, stub_unused_meshes=False)
 DEFAULT_EDITS = SceneEdits()
 
 
@@ -142,6 +143,28 @@ def _decimate_meshes(spec: mujoco.MjSpec, m: mujoco.MjModel, target: int) -> Non
             mesh.userfacetexcoord = []
 
 
+# A tetrahedron: the smallest mesh MuJoCo compiles (it needs a volume), for meshes nothing uses.
+_STUB_VERTS = [0.0, 0.0, 0.0, 0.01, 0.0, 0.0, 0.0, 0.01, 0.0, 0.0, 0.0, 0.01]
+_STUB_FACES = [0, 2, 1, 0, 1, 3, 0, 3, 2, 1, 2, 3]
+
+
+def unused_meshes(m: mujoco.MjModel) -> set[int]:
+    used = {int(m.geom_dataid[g]) for g in range(m.ngeom) if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH}
+    return set(range(m.nmesh)) - used
+
+
+def _stub_unused_meshes(spec: mujoco.MjSpec, m: mujoco.MjModel) -> None:
+    """Replace meshes no geom uses by a tetrahedron, keeping every mesh id. The LIBERO object scenes
+    carry an unused 180k-vertex room mesh: it was 40% of their bundle and half of their BVH nodes."""
+    for mid in sorted(unused_meshes(m)):
+        mesh = spec.mesh(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_MESH, mid))
+        mesh.file = ""
+        mesh.scale = [1.0, 1.0, 1.0]
+        mesh.uservert, mesh.userface = list(_STUB_VERTS), list(_STUB_FACES)
+        mesh.usernormal, mesh.userfacenormal = [], []
+        mesh.usertexcoord, mesh.userfacetexcoord = [], []
+
+
 def _downscale_textures(spec: mujoco.MjSpec, size: int, workdir: Path) -> None:
     import cv2
 
@@ -199,6 +222,8 @@ def build_model(xml: str, edits: SceneEdits = DEFAULT_EDITS) -> mujoco.MjModel:
     with tempfile.TemporaryDirectory() as tmp:
         if edits.render_faces:
             _decimate_meshes(spec, raw, edits.render_faces)
+        if edits.stub_unused_meshes:
+            _stub_unused_meshes(spec, raw)
         if edits.texture_size:
             _downscale_textures(spec, edits.texture_size, Path(tmp))
         if edits.filter_fixture_contacts:

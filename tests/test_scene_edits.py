@@ -1,7 +1,8 @@
 """`scene.DEFAULT_EDITS` against the unedited export (`scene.RAW`), on CPU MuJoCo with CpuOSCEnv.
 
 The edits are for speed only, so each is checked for doing what it says and for leaving the physics
-alone: decimated render meshes are visual-only and within the face budget, file textures within the
+alone: decimated render meshes are visual-only and within the face budget, meshes no geom uses are
+stubbed (same id), file textures within the
 size budget, collision geometry / inertia / joints / actuators bit-identical, excluded contact pairs
 only between fixture bodies, and the same scripted reach / rotate / grasp / lift from several init
 states gives the same robot, end-effector, object and fixture-joint trajectories.
@@ -91,8 +92,14 @@ def test_render_meshes_decimated_collision_meshes_untouched(scenes):
     collision = _mesh_users(raw, _collision_geoms(raw))
     visual_only = _mesh_users(raw, all_geoms) - collision
     decimated = 0
+    unused = scene.unused_meshes(raw)
+    assert unused == scene.unused_meshes(ed)          # the same ids, still used by no geom
     for k in range(raw.nmesh):
         name = mujoco.mj_id2name(raw, mujoco.mjtObj.mjOBJ_MESH, k)
+        if k in unused:  # stubbed: a tetrahedron under the same name and id
+            assert scene.DEFAULT_EDITS.stub_unused_meshes and (ed.mesh_vertnum[k], ed.mesh_facenum[k]) == (4, 4), name
+            assert mujoco.mj_id2name(ed, mujoco.mjtObj.mjOBJ_MESH, k) == name
+            continue
         if k in visual_only and raw.mesh_facenum[k] > budget:
             assert 0 < ed.mesh_facenum[k] <= budget, f"{name}: {raw.mesh_facenum[k]} -> {ed.mesh_facenum[k]} faces"
             (a0, a1), (b0, b1) = _mesh_box(raw, k), _mesh_box(ed, k)
