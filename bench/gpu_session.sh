@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The GPU measurements of a device session, in parts that each fit one device call (<= 10 min):
 #   bash bench/gpu_session.sh unpack profile:4096 env:4096 expert:libero_spatial plus:libero_spatial latency:all cache
+#   bash bench/gpu_session.sh latency:layouts latency:trace     # JAX only: needs no payload
 # Results are appended as JSON lines under $RESULTS (default $OUT, else /tmp/results).
 # Needs the payload install of ../shared/device/README.md (PYTHONPATH=/tmp/site:$PWD) and the .carry packs.
 set -uo pipefail
@@ -11,7 +12,10 @@ cd "$(dirname "$0")/.."
 for part in "$@"; do
   echo "=== $(date +%T) $part"
   case "$part" in
-    unpack) for p in .carry/*.tar.xz; do python -m mjx_tasks.carry unpack "$p"; done
+    # stage: keep the packs a call carried (under .carry/) in /tmp/carry, which outlives the call while the
+    # machine stays warm, so packs can travel over several calls (each carries at most 64 MiB).
+    stage) mkdir -p /tmp/carry && cp .carry/*.tar.xz /tmp/carry/ 2>/dev/null; ls /tmp/carry ;;
+    unpack) for p in .carry/*.tar.xz /tmp/carry/*.tar.xz; do [ -f "$p" ] && python -m mjx_tasks.carry unpack "$p"; done
             nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader ;;
     env:*) python bench/env_throughput.py --worlds "${part#env:}" --out "$RESULTS/env_throughput.jsonl" ;;
     eval) python eval.py --grid libero --suites libero_spatial --policy zero --quiet --out "$RESULTS/eval_default.json" ;;
@@ -24,7 +28,12 @@ for part in "$@"; do
     latency:effvla) python eval.py latency --substrate effvla --scale l/l/l --dtype bf16 --prefix \
                       --out "$RESULTS/latency.jsonl" ;;
     latency:torch) python bench/latency_torch.py --out "$RESULTS/latency.jsonl" ;;
-    latency:all) python eval.py latency --all --dtype bf16 --out "$RESULTS/latency.jsonl" ;;
+    latency:all) python eval.py latency --all --dtype bf16 --fuse-projections --runs 30 --warmup 3 \
+                   --out "$RESULTS/latency.jsonl" ;;
+    latency:layouts) python bench/latency_variants.py --only layouts,dsf --runs 30 --warmup 3 --timeout 280 \
+                       --out "$RESULTS/latency.jsonl" ;;
+    latency:trace) python bench/latency_trace.py --layout packed --calls 3 --trace-dir "$RESULTS/traces" \
+                     --out "$RESULTS/latency_trace.jsonl" ;;
     cache) tar -cJf "$RESULTS/warp_cache.tar.xz" -C ~/.cache warp ;;
     *) echo "unknown part $part" >&2; exit 2 ;;
   esac
