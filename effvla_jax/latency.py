@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime
+import functools
 import json
 import os
 import statistics
@@ -65,12 +66,23 @@ def prepare(cfg: policy.PolicyConfig, dtype: str = "bfloat16", attn_impl: str = 
 
 
 def random_params(cfg: policy.PolicyConfig, seed: int = 0) -> policy.Params:
-    """Params created on the default device in cfg.param_dtype.
+    """Params of `policy.create`'s structure, shapes and dtypes, created on the default device: matrices
+    N(0, 0.02), vectors (norm scales, biases) ones. Latency needs real sizes, not a trained init: one
+    small jitted fill per distinct shape (~20 at l/l/l, a few seconds to compile) instead of one program
+    for all of `create` (~30 s). An RBG key: XLA compiles RngBitGenerator far faster than threefry."""
+    shapes = jax.eval_shape(lambda k: policy.create(k, cfg), jax.random.key(0, impl="unsafe_rbg"))
+    leaves, treedef = jax.tree.flatten(shapes)
+    keys = jax.random.split(jax.random.key(seed, impl="unsafe_rbg"), len(leaves))
+    return jax.tree.unflatten(treedef, [_fill(k, x.shape, x.dtype) for k, x in zip(keys, leaves)])
 
-    An RBG key: weights only need to be random, and XLA compiles RngBitGenerator far faster than
-    hundreds of threefry draws."""
-    key = jax.random.key(seed, impl="unsafe_rbg")
-    return jax.jit(policy.create, static_argnums=1)(key, cfg)
+
+@functools.partial(jax.jit, static_argnums=(1, 2))
+def _fill(key: jax.Array, shape: tuple[int, ...], dtype) -> jax.Array:
+    if not jnp.issubdtype(dtype, jnp.floating):
+        return jnp.zeros(shape, dtype)
+    if len(shape) < 2:
+        return jnp.ones(shape, dtype)
+    return (0.02 * jax.random.normal(key, shape, jnp.float32)).astype(dtype)
 
 
 def inference_params(params: policy.Params, cfg: policy.PolicyConfig, fuse: bool, stack: bool = False
