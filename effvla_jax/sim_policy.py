@@ -64,8 +64,9 @@ def sim_policy(params: Any, cfg: policy_lib.PolicyConfig, fmt: obs_format.ObsFor
         chunk, _ = policy_lib.act(p, cfg, x, key)
         return jnp.clip(chunk, -1.0, 1.0)
 
-    return PolicySpec(fn, params=params, chunk=cfg.chunk, needs_images=True, name=name, replan=replan,
-                      encode=functools.partial(encode_instructions, cfg))
+    # The inference layout (fewer, wider GEMMs; same chunk): the checkpoint's stays as it is.
+    return PolicySpec(fn, params=policy_lib.fuse_projections(params), chunk=cfg.chunk, needs_images=True, name=name,
+                      replan=replan, encode=functools.partial(encode_instructions, cfg))
 
 
 def random_init(substrate: str, scale: str, seed: int = 0, **overrides: Any
