@@ -119,9 +119,9 @@ def trace_act(substrate: str, scale: str, dtype: str, calls: int, warmup: int, l
 
     from effvla_jax import latency, policy, scales
 
-    fuse, scan, stack = latency.LAYOUTS[layout]
+    fuse, scan, stack, vec = latency.LAYOUTS[layout]
     cfg = latency.prepare(scales.make_config(substrate, scale), dtype, attn_impl, scan)
-    params = latency.inference_params(latency.random_params(cfg), cfg, fuse, stack)
+    params = latency.inference_params(latency.random_params(cfg), cfg, fuse, stack, vec)
     print("latency_trace: weights ready, compiling", file=sys.stderr, flush=True)
     obs = latency.latency_obs(cfg)
     key = jax.random.PRNGKey(0)
@@ -148,7 +148,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--attn-impl", default="auto")
     ap.add_argument("--layout", default="unfused", help="param layout (effvla_jax.latency.LAYOUTS): unfused, "
-                    "fused, scan, fused_scan, packed")
+                    "fused, scan, fused_scan, packed, fused_vec")
     ap.add_argument("--tag", default=None, help="label stored in the record (e.g. the XLA flags tried)")
     ap.add_argument("--trace-dir", default=None, help="where to keep the perfetto trace (default: not kept)")
     ap.add_argument("--out", default=None, help="append the summary as one JSON line to this file")

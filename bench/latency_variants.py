@@ -20,7 +20,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 VARIANTS = {
     # The layouts: unfused (~930 arrays per call), fused q/k/v + gate/up (~620), packed = fused with
     # the vision and LM layers stacked per weight kind (~70, unrolled over static slices), fused_scan.
-    "layouts": ("", ["--layouts", "unfused,fused,packed,fused_scan"]),
+    # fused_vec = fused with each layer's norm scales and biases in one array (~340).
+    "layouts": ("", ["--layouts", "unfused,fused,fused_vec,packed,fused_scan"]),
     "default": ("", []),
     # CUDA graphs for everything (XLA already launches the fusions as one graph by default).
     "graphs": ("--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL "

@@ -18,6 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from effvla_jax import vector_pack
+
 from effvla_jax.weights import CheckpointError, load_checkpoint, read_config, take
 
 ATTN_IMPLS = ("xla", "cudnn")
@@ -218,6 +220,7 @@ def decoder_layer(layer: Params, cfg: LanguageConfig, x: jax.Array, positions: j
     """
     B, T, _ = x.shape
     H, K, D = cfg.num_heads, cfg.num_kv_heads, cfg.head_dim
+    layer = vector_pack.unpack(layer)  # no-op unless policy.pack_vectors packed it
     a = layer["self_attn"]
     h = rms_norm(x, layer["input_layernorm"]["weight"], cfg.rms_eps)
     if "qkv_proj" in a:  # fused (fuse_projections): one GEMM instead of three

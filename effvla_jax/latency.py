@@ -85,14 +85,17 @@ def _fill(key: jax.Array, shape: tuple[int, ...], dtype) -> jax.Array:
     return (0.02 * jax.random.normal(key, shape, jnp.float32)).astype(dtype)
 
 
-def inference_params(params: policy.Params, cfg: policy.PolicyConfig, fuse: bool, stack: bool = False
-                     ) -> policy.Params:
+def inference_params(params: policy.Params, cfg: policy.PolicyConfig, fuse: bool, stack: bool = False,
+                     vec: bool = False) -> policy.Params:
     """The layout timed: optionally fused projections (policy.fuse_projections); `stack`: vision and LM
-    layers stacked per weight kind (policy.stack_layers: ~70 arrays per call instead of ~900); with
+    layers stacked per weight kind (policy.stack_layers: ~70 arrays per call instead of ~900); `vec`: each
+    layer's 1-D weights in one array (policy.pack_vectors: ~340 arrays, nothing sliced but vectors); with
     scan_layers the LM layers are stacked once here, so the scan does not re-stack (copy) every weight
     inside each call."""
     if fuse:
         params = policy.fuse_projections(params)
+    if vec:
+        params = policy.pack_vectors(params)
     if stack:
         params = policy.stack_layers(params)
     if cfg.language.scan_layers:
@@ -130,13 +133,13 @@ def _summary(times: list[float]) -> dict[str, float]:
 def profile(cfg: policy.PolicyConfig, dtype: str = "bfloat16", runs: int = 100, warmup: int = 10,
             *, attn_impl: str = "auto", scan_layers: bool | None = None,
             head_attn_impl: str | None = None, seed: int = 0, fuse: bool = False, stack: bool = False,
-            base_params: policy.Params | None = None) -> dict:
+            vec: bool = False, base_params: policy.Params | None = None) -> dict:
     """Latency of `policy.act` at batch 1 (see the module docstring); `fuse`: with the fused-projection
     inference layout (policy.fuse_projections); `base_params`: reuse these random params (unfused,
     unstacked, cfg.param_dtype) instead of drawing new ones, to time several layouts in one process."""
     cfg = prepare(cfg, dtype, attn_impl, scan_layers, head_attn_impl)
     raw = random_params(cfg, seed) if base_params is None else base_params
-    params = inference_params(raw, cfg, fuse, stack)
+    params = inference_params(raw, cfg, fuse, stack, vec)
     jax.block_until_ready(params)
     obs = latency_obs(cfg, 1, seed)
     key = jax.random.PRNGKey(seed)
@@ -147,7 +150,7 @@ def profile(cfg: policy.PolicyConfig, dtype: str = "bfloat16", runs: int = 100, 
     # Counted on the unrolled program: XLA's analysis counts a loop body once, not once per layer.
     flat = dataclasses.replace(cfg, language=dataclasses.replace(cfg.language, scan_layers=False))
     flops = program_flops(jax.jit(policy.act, static_argnums=1),
-                          jax.eval_shape(lambda p: inference_params(p, flat, fuse, stack), raw), flat, obs, key)
+                          jax.eval_shape(lambda p: inference_params(p, flat, fuse, stack, vec), raw), flat, obs, key)
     del raw
     times, out = time_fn(lambda: act(params, cfg, obs, key), runs, warmup)
     chunk, aux = out
@@ -157,8 +160,8 @@ def profile(cfg: policy.PolicyConfig, dtype: str = "bfloat16", runs: int = 100, 
            **_summary(times), "params": policy.count_params(params), "runs": runs, "warmup": warmup,
            "compile_s": compile_s, "attn_impl": cfg.language.attn_impl,
            "head_attn_impl": cfg.head.attn_impl or cfg.language.attn_impl,
-           "scan_layers": cfg.language.scan_layers, "fused": fuse, "stacked": stack,
-           "layout": {v: k for k, v in LAYOUTS.items()}[(fuse, cfg.language.scan_layers, stack)],
+           "scan_layers": cfg.language.scan_layers, "fused": fuse, "stacked": stack, "vectors_packed": vec,
+           "layout": {v: k for k, v in LAYOUTS.items()}[(fuse, cfg.language.scan_layers, stack, vec)],
            "batch": 1, "chunk": cfg.chunk, "flops": flops}
     if flops:
         res["tflop_per_s"] = flops / (res["mean_ms"] * 1e-3) / 1e12
@@ -224,12 +227,13 @@ def profile_prefix(cfg: policy.PolicyConfig, dtype: str = "bfloat16", runs: int 
 
 # ----------------------------------------------------------------------------- records / CLI
 
-# name -> (fuse_projections, scan_layers, stack_layers): the parameter layouts `profile` can time.
-LAYOUTS = {"unfused": (False, False, False), "fused": (True, False, False), "scan": (False, True, False),
-           "fused_scan": (True, True, False), "packed": (True, False, True)}
+# name -> (fuse_projections, scan_layers, stack_layers, pack_vectors): the parameter layouts `profile` times.
+LAYOUTS = {"unfused": (False, False, False, False), "fused": (True, False, False, False),
+           "scan": (False, True, False, False), "fused_scan": (True, True, False, False),
+           "packed": (True, False, True, False), "fused_vec": (True, False, False, True)}
 
 
-def parse_layouts(text: str) -> list[tuple[bool, bool, bool]]:
+def parse_layouts(text: str) -> list[tuple[bool, bool, bool, bool]]:
     names = [n for n in text.split(",") if n]
     bad = [n for n in names if n not in LAYOUTS]
     if bad or not names:
@@ -312,15 +316,15 @@ def main(argv: list[str] | None = None, command: str | None = None) -> list[dict
     args = build_parser().parse_args(argv)
     command = command or "python eval.py latency " + " ".join(argv)
     todo = cells(args)
-    layouts = parse_layouts(args.layouts) if args.layouts else [(args.fuse_projections, args.scan_layers, False)]
+    layouts = parse_layouts(args.layouts) if args.layouts else [(args.fuse_projections, args.scan_layers, False, False)]
     results = []
     for sub, scale in todo:
         cfg = scales.make_config(sub, scale)
         base = None if len(layouts) == 1 else random_params(prepare(cfg, args.dtype), 0)
-        for fuse, scan, stack in layouts:
+        for fuse, scan, stack, vec in layouts:
             r = profile(cfg, args.dtype, args.runs, args.warmup, attn_impl=args.attn_impl,
                         scan_layers=scan or None, head_attn_impl=args.head_attn_impl, fuse=fuse, stack=stack,
-                        base_params=base)
+                        vec=vec, base_params=base)
             results.append(record(r, command, args.tag))
             print(format_table(results[-1:]).splitlines()[-1], flush=True)
         del base

@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from effvla_jax import language, vision
+from effvla_jax import language, vector_pack, vision
 from effvla_jax.heads import fast as fast_head
 from effvla_jax.heads import flow, kvshare
 from effvla_jax.heads import mlp as mlp_head
@@ -228,6 +228,24 @@ def stack_layers(params: Params) -> Params:
     same chunk. Apply after fuse_projections."""
     return {**params, "vision": vision.stack_layers(params["vision"]),
             "language": language.stack_layers(params["language"])}
+
+
+def pack_vectors(params: Params) -> Params:
+    """Inference layout: each vision, LM and Qwen-layer-head layer's 1-D weights in one array
+    (vector_pack: 5 arrays per layer instead of 7 / 12 after fuse_projections; ~340 at l/l/l instead of
+    ~620); `act` gives the same chunk. Layer lists only (not stack_layers' stacked dicts)."""
+    def layers(xs):
+        return [vector_pack.pack(x) for x in xs] if isinstance(xs, list) else xs
+
+    out = {**params, "vision": {**params["vision"], "encoder": {
+        **params["vision"]["encoder"], "layers": layers(params["vision"]["encoder"]["layers"])}},
+        "language": {**params["language"], "layers": layers(params["language"]["layers"])}}
+    head = params.get("head")
+    if isinstance(head, dict) and isinstance(head.get("layers"), list) and all(
+            isinstance(x, dict) and "self_attn" in x and "mlp" in x and ("gate_proj" in x["mlp"] or "gate_up_proj"
+                                                                         in x["mlp"]) for x in head["layers"]):
+        out["head"] = {**head, "layers": layers(head["layers"])}
+    return out
 
 
 def count_params(tree: Any) -> int:

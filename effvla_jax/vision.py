@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from effvla_jax import vector_pack
 from effvla_jax.language import ATTN_IMPLS, attention_core
 from effvla_jax.weights import load_checkpoint, read_config, take
 
@@ -153,6 +154,7 @@ def _encoder_layer(layer: Params, cfg: VisionConfig, x: jax.Array, mask: jax.Arr
     B, N, E = x.shape
     H = cfg.num_heads
     D = E // H
+    layer = vector_pack.unpack(layer)  # no-op unless policy.pack_vectors packed it
     a = layer["self_attn"]
     h = layer_norm(layer["layer_norm1"], x, cfg.layer_norm_eps)
     if "qkv_proj" in a:  # fused (fuse_projections)

@@ -211,3 +211,10 @@ def test_fused_projections_give_the_same_chunk(sub):
     (c, _), (lc, _) = fn(packed, batch, KEY(0))
     np.testing.assert_allclose(np.asarray(a), np.asarray(c), atol=2e-5)
     np.testing.assert_allclose(float(la), float(lc), rtol=2e-5)
+    vec = policy.pack_vectors(fused)                         # norm scales and biases: one array per layer
+    assert len(jax.tree.leaves(vec["language"]["layers"][0])) == 5
+    assert len(jax.tree.leaves(vec["vision"]["encoder"]["layers"][0])) == 5
+    assert policy.count_params(vec) == policy.count_params(params)
+    (d, _), (ld, _) = fn(vec, batch, KEY(0))
+    np.testing.assert_allclose(np.asarray(a), np.asarray(d), atol=2e-5)
+    np.testing.assert_allclose(float(la), float(ld), rtol=2e-5)
