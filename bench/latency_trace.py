@@ -119,9 +119,8 @@ def trace_act(substrate: str, scale: str, dtype: str, calls: int, warmup: int, l
 
     from effvla_jax import latency, policy, scales
 
-    fuse, scan, stack, vec = latency.LAYOUTS[layout]
-    cfg = latency.prepare(scales.make_config(substrate, scale), dtype, attn_impl, scan)
-    params = latency.inference_params(latency.random_params(cfg), cfg, fuse, stack, vec)
+    cfg = latency.prepare(scales.make_config(substrate, scale), dtype, attn_impl, latency.layout_of(layout).scan)
+    params = latency.inference_params(latency.random_params(cfg), layout)
     print("latency_trace: weights ready, compiling", file=sys.stderr, flush=True)
     obs = latency.latency_obs(cfg)
     key = jax.random.PRNGKey(0)

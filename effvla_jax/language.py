@@ -329,7 +329,8 @@ def stack_layers(params: Params) -> Params:
     return {**params, "layers": jax.tree.map(lambda *xs: jnp.stack(xs), *layers)}
 
 
-def _concat_linears(ps: list[Params]) -> Params:
+def concat_linears(ps: list[Params]) -> Params:
+    """Linear layers on the same input as one (kernels and biases concatenated along the output axis)."""
     out = {"kernel": jnp.concatenate([p["kernel"] for p in ps], axis=-1)}
     if any("bias" in p for p in ps):
         out["bias"] = jnp.concatenate([p["bias"] if "bias" in p else jnp.zeros(
@@ -343,8 +344,8 @@ def fuse_layer(layer: Params) -> Params:
     a, m = layer["self_attn"], layer["mlp"]
     if "qkv_proj" in a:
         return layer
-    attn = {"qkv_proj": _concat_linears([a["q_proj"], a["k_proj"], a["v_proj"]]), "o_proj": a["o_proj"]}
-    mlp = {"gate_up_proj": _concat_linears([m["gate_proj"], m["up_proj"]]), "down_proj": m["down_proj"]}
+    attn = {"qkv_proj": concat_linears([a["q_proj"], a["k_proj"], a["v_proj"]]), "o_proj": a["o_proj"]}
+    mlp = {"gate_up_proj": concat_linears([m["gate_proj"], m["up_proj"]]), "down_proj": m["down_proj"]}
     return {**layer, "self_attn": attn, "mlp": mlp}
 
 

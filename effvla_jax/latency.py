@@ -24,7 +24,7 @@ import statistics
 import subprocess
 import sys
 import time
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -85,20 +85,39 @@ def _fill(key: jax.Array, shape: tuple[int, ...], dtype) -> jax.Array:
     return (0.02 * jax.random.normal(key, shape, jnp.float32)).astype(dtype)
 
 
-def inference_params(params: policy.Params, cfg: policy.PolicyConfig, fuse: bool, stack: bool = False,
-                     vec: bool = False) -> policy.Params:
-    """The layout timed: optionally fused projections (policy.fuse_projections); `stack`: vision and LM
-    layers stacked per weight kind (policy.stack_layers: ~70 arrays per call instead of ~900); `vec`: each
-    layer's 1-D weights in one array (policy.pack_vectors: ~340 arrays, nothing sliced but vectors); with
-    scan_layers the LM layers are stacked once here, so the scan does not re-stack (copy) every weight
-    inside each call."""
-    if fuse:
+class Layout(NamedTuple):
+    """How the timed params are laid out. fuse: fused projections (policy.fuse_projections); scan: LM
+    layers scanned, stacked once outside the call so the scan does not re-stack (copy) every weight in
+    each call; stack: vision and LM layers stacked per weight kind (policy.stack_layers: ~70 arrays per
+    call instead of ~900); vec: each layer's 1-D weights in one array (policy.pack_vectors: ~340 arrays,
+    nothing sliced but vectors)."""
+    fuse: bool = False
+    scan: bool = False
+    stack: bool = False
+    vec: bool = False
+
+
+LAYOUTS = {"unfused": Layout(), "fused": Layout(fuse=True), "scan": Layout(scan=True),
+           "fused_scan": Layout(fuse=True, scan=True), "packed": Layout(fuse=True, stack=True),
+           "fused_vec": Layout(fuse=True, vec=True)}
+
+
+def layout_of(name: str) -> Layout:
+    if name not in LAYOUTS:
+        raise ValueError(f"latency: unknown layout {name!r}; known: {', '.join(LAYOUTS)}")
+    return LAYOUTS[name]
+
+
+def inference_params(params: policy.Params, layout: str) -> policy.Params:
+    """The params (as random_params makes them) in a named layout (LAYOUTS)."""
+    lay = layout_of(layout)
+    if lay.fuse:
         params = policy.fuse_projections(params)
-    if vec:
+    if lay.vec:
         params = policy.pack_vectors(params)
-    if stack:
+    if lay.stack:
         params = policy.stack_layers(params)
-    if cfg.language.scan_layers:
+    if lay.scan:
         params = {**params, "language": language.stack_layers(params["language"])}
     return params
 
@@ -131,15 +150,15 @@ def _summary(times: list[float]) -> dict[str, float]:
 
 
 def profile(cfg: policy.PolicyConfig, dtype: str = "bfloat16", runs: int = 100, warmup: int = 10,
-            *, attn_impl: str = "auto", scan_layers: bool | None = None,
-            head_attn_impl: str | None = None, seed: int = 0, fuse: bool = False, stack: bool = False,
-            vec: bool = False, base_params: policy.Params | None = None) -> dict:
-    """Latency of `policy.act` at batch 1 (see the module docstring); `fuse`: with the fused-projection
-    inference layout (policy.fuse_projections); `base_params`: reuse these random params (unfused,
-    unstacked, cfg.param_dtype) instead of drawing new ones, to time several layouts in one process."""
-    cfg = prepare(cfg, dtype, attn_impl, scan_layers, head_attn_impl)
+            *, attn_impl: str = "auto", layout: str = "unfused", head_attn_impl: str | None = None,
+            seed: int = 0, base_params: policy.Params | None = None) -> dict:
+    """Latency of `policy.act` at batch 1 (see the module docstring) with the params in `layout`
+    (LAYOUTS); `base_params`: reuse these random params (random_params' layout and dtype) instead of
+    drawing new ones, to time several layouts in one process."""
+    lay = layout_of(layout)
+    cfg = prepare(cfg, dtype, attn_impl, lay.scan, head_attn_impl)
     raw = random_params(cfg, seed) if base_params is None else base_params
-    params = inference_params(raw, cfg, fuse, stack, vec)
+    params = inference_params(raw, layout)
     jax.block_until_ready(params)
     obs = latency_obs(cfg, 1, seed)
     key = jax.random.PRNGKey(seed)
@@ -149,8 +168,9 @@ def profile(cfg: policy.PolicyConfig, dtype: str = "bfloat16", runs: int = 100, 
     compile_s = time.perf_counter() - t0
     # Counted on the unrolled program: XLA's analysis counts a loop body once, not once per layer.
     flat = dataclasses.replace(cfg, language=dataclasses.replace(cfg.language, scan_layers=False))
+    unrolled = {"scan": "unfused", "fused_scan": "fused"}.get(layout, layout)
     flops = program_flops(jax.jit(policy.act, static_argnums=1),
-                          jax.eval_shape(lambda p: inference_params(p, flat, fuse, stack, vec), raw), flat, obs, key)
+                          jax.eval_shape(lambda p: inference_params(p, unrolled), raw), flat, obs, key)
     del raw
     times, out = time_fn(lambda: act(params, cfg, obs, key), runs, warmup)
     chunk, aux = out
@@ -160,9 +180,8 @@ def profile(cfg: policy.PolicyConfig, dtype: str = "bfloat16", runs: int = 100, 
            **_summary(times), "params": policy.count_params(params), "runs": runs, "warmup": warmup,
            "compile_s": compile_s, "attn_impl": cfg.language.attn_impl,
            "head_attn_impl": cfg.head.attn_impl or cfg.language.attn_impl,
-           "scan_layers": cfg.language.scan_layers, "fused": fuse, "stacked": stack, "vectors_packed": vec,
-           "layout": {v: k for k, v in LAYOUTS.items()}[(fuse, cfg.language.scan_layers, stack, vec)],
-           "batch": 1, "chunk": cfg.chunk, "flops": flops}
+           "scan_layers": cfg.language.scan_layers, "fused": lay.fuse, "stacked": lay.stack,
+           "vectors_packed": lay.vec, "layout": layout, "batch": 1, "chunk": cfg.chunk, "flops": flops}
     if flops:
         res["tflop_per_s"] = flops / (res["mean_ms"] * 1e-3) / 1e12
     if "decode_steps" in aux:
@@ -194,14 +213,15 @@ def prefix_forward(params: policy.Params, cfg: policy.PolicyConfig, obs: dict):
 
 
 def profile_prefix(cfg: policy.PolicyConfig, dtype: str = "bfloat16", runs: int = 100, warmup: int = 10,
-                   *, attn_impl: str = "auto", scan_layers: bool | None = None, seed: int = 0,
-                   outputs: str = "kv", fuse: bool = False) -> dict:
+                   *, attn_impl: str = "auto", layout: str = "unfused", seed: int = 0,
+                   outputs: str = "kv") -> dict:
     """Latency of the V+L prefix (no head), for the comparison against HF transformers.
     outputs "kv": returns the hidden states and every layer's KV cache (what HF returns with
     use_cache=True); "scalar": the same computation reduced to one number."""
-    cfg = prepare(dataclasses.replace(cfg, proprio_dim=0), dtype, attn_impl, scan_layers)
+    lay = layout_of(layout)
+    cfg = prepare(dataclasses.replace(cfg, proprio_dim=0), dtype, attn_impl, lay.scan)
     params = random_params(cfg, seed)
-    params = inference_params({k: v for k, v in params.items() if k != "head"}, cfg, fuse)
+    params = inference_params({k: v for k, v in params.items() if k != "head"}, layout)
     obs = latency_obs(cfg, 1, seed)
     def reduced(params, cfg, obs):
         # The same work with one scalar out: if this is much faster, the cost is in the outputs.
@@ -218,7 +238,8 @@ def profile_prefix(cfg: policy.PolicyConfig, dtype: str = "bfloat16", runs: int 
     res = {"substrate": "prefix", "scale": cfg.scale, "dtype": cfg.compute_dtype, "impl": "jax",
            **_summary(times), "params": policy.count_params(params), "runs": runs, "warmup": warmup,
            "compile_s": compile_s, "attn_impl": cfg.language.attn_impl,
-           "scan_layers": cfg.language.scan_layers, "fused": fuse, "batch": 1, "prefix_outputs": outputs,
+           "scan_layers": cfg.language.scan_layers, "fused": lay.fuse, "layout": layout, "batch": 1,
+           "prefix_outputs": outputs,
            "prefix_tokens": cfg.num_vision_tokens + cfg.max_text_tokens, "flops": flops}
     if flops:
         res["tflop_per_s"] = flops / (res["mean_ms"] * 1e-3) / 1e12
@@ -227,18 +248,16 @@ def profile_prefix(cfg: policy.PolicyConfig, dtype: str = "bfloat16", runs: int 
 
 # ----------------------------------------------------------------------------- records / CLI
 
-# name -> (fuse_projections, scan_layers, stack_layers, pack_vectors): the parameter layouts `profile` times.
-LAYOUTS = {"unfused": (False, False, False, False), "fused": (True, False, False, False),
-           "scan": (False, True, False, False), "fused_scan": (True, True, False, False),
-           "packed": (True, False, True, False), "fused_vec": (True, False, False, True)}
-
-
-def parse_layouts(text: str) -> list[tuple[bool, bool, bool, bool]]:
-    names = [n for n in text.split(",") if n]
+def parse_layouts(args: argparse.Namespace) -> list[str]:
+    """--layouts, else the one layout --fuse-projections / --scan-layers name."""
+    if not args.layouts:
+        return [("fused_" if args.fuse_projections else "") + "scan" if args.scan_layers
+                else "fused" if args.fuse_projections else "unfused"]
+    names = [n for n in args.layouts.split(",") if n]
     bad = [n for n in names if n not in LAYOUTS]
     if bad or not names:
-        raise SystemExit(f"latency: unknown layout(s) {bad or text!r}; known: {', '.join(LAYOUTS)}")
-    return [LAYOUTS[n] for n in names]
+        raise SystemExit(f"latency: unknown layout(s) {bad or args.layouts!r}; known: {', '.join(LAYOUTS)}")
+    return names
 
 
 def git_commit() -> str:
@@ -316,15 +335,14 @@ def main(argv: list[str] | None = None, command: str | None = None) -> list[dict
     args = build_parser().parse_args(argv)
     command = command or "python eval.py latency " + " ".join(argv)
     todo = cells(args)
-    layouts = parse_layouts(args.layouts) if args.layouts else [(args.fuse_projections, args.scan_layers, False, False)]
+    layouts = parse_layouts(args)
     results = []
     for sub, scale in todo:
         cfg = scales.make_config(sub, scale)
         base = None if len(layouts) == 1 else random_params(prepare(cfg, args.dtype), 0)
-        for fuse, scan, stack, vec in layouts:
-            r = profile(cfg, args.dtype, args.runs, args.warmup, attn_impl=args.attn_impl,
-                        scan_layers=scan or None, head_attn_impl=args.head_attn_impl, fuse=fuse, stack=stack,
-                        vec=vec, base_params=base)
+        for layout in layouts:
+            r = profile(cfg, args.dtype, args.runs, args.warmup, attn_impl=args.attn_impl, layout=layout,
+                        head_attn_impl=args.head_attn_impl, base_params=base)
             results.append(record(r, command, args.tag))
             print(format_table(results[-1:]).splitlines()[-1], flush=True)
         del base
@@ -332,8 +350,7 @@ def main(argv: list[str] | None = None, command: str | None = None) -> list[dict
         scale = todo[0][1] if args.scale in scales.OURS else "l/l/l"
         for outputs in ("kv", "scalar"):
             r = profile_prefix(scales.make_config("effvla", scale), args.dtype, args.runs, args.warmup,
-                               attn_impl=args.attn_impl, scan_layers=args.scan_layers or None, outputs=outputs,
-                               fuse=args.fuse_projections)
+                               attn_impl=args.attn_impl, layout=layouts[0], outputs=outputs)
             results.append(record(r, command, args.tag))
     print()
     print(format_table(results))

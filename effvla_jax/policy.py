@@ -216,10 +216,17 @@ def fuse_projections(params: Params) -> Params:
     out = {**params, "vision": vision.fuse_projections(params["vision"]),
            "language": language.fuse_projections(params["language"])}
     head = params.get("head")
-    if isinstance(head, dict) and isinstance(head.get("layers"), list) and all(
-            "self_attn" in layer and "mlp" in layer and "gate_proj" in layer["mlp"] for layer in head["layers"]):
+    if _has_qwen_layers(head):
         out["head"] = {**head, "layers": [language.fuse_layer(layer) for layer in head["layers"]]}
     return out
+
+
+def _has_qwen_layers(head: Any) -> bool:
+    """A head whose 'layers' are Qwen2 decoder layers (OFT-TF / EffVLA families, pi0-vlminit), unfused
+    or fused; pi0's DiT blocks are not."""
+    return isinstance(head, dict) and isinstance(head.get("layers"), list) and all(
+        isinstance(x, dict) and "self_attn" in x and "mlp" in x
+        and ("gate_proj" in x["mlp"] or "gate_up_proj" in x["mlp"]) for x in head["layers"])
 
 
 def stack_layers(params: Params) -> Params:
@@ -241,9 +248,7 @@ def pack_vectors(params: Params) -> Params:
         **params["vision"]["encoder"], "layers": layers(params["vision"]["encoder"]["layers"])}},
         "language": {**params["language"], "layers": layers(params["language"]["layers"])}}
     head = params.get("head")
-    if isinstance(head, dict) and isinstance(head.get("layers"), list) and all(
-            isinstance(x, dict) and "self_attn" in x and "mlp" in x and ("gate_proj" in x["mlp"] or "gate_up_proj"
-                                                                         in x["mlp"]) for x in head["layers"]):
+    if _has_qwen_layers(head):
         out["head"] = {**head, "layers": layers(head["layers"])}
     return out
 

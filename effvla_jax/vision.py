@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from effvla_jax import vector_pack
-from effvla_jax.language import ATTN_IMPLS, attention_core
+from effvla_jax.language import ATTN_IMPLS, attention_core, concat_linears
 from effvla_jax.weights import load_checkpoint, read_config, take
 
 Params = dict[str, Any]
@@ -219,8 +219,7 @@ def fuse_projections(params: Params) -> Params:
         a = layer["self_attn"]
         if "qkv_proj" in a:
             return layer
-        names = ("q_proj", "k_proj", "v_proj")
-        qkv = {k: jnp.concatenate([a[n][k] for n in names], axis=-1) for k in ("kernel", "bias")}
+        qkv = concat_linears([a["q_proj"], a["k_proj"], a["v_proj"]])
         return {**layer, "self_attn": {"qkv_proj": qkv, "out_proj": a["out_proj"]}}
 
     enc = params["encoder"]
