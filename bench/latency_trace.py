@@ -139,6 +139,10 @@ def trace_act(substrate: str, scale: str, dtype: str, calls: int, warmup: int, l
 
 
 def main(argv: list[str] | None = None) -> dict:
+    import jax
+
+    from effvla_jax import latency
+
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--substrate", default="effvla")
     ap.add_argument("--scale", default="l/l/l")
@@ -146,19 +150,14 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--calls", type=int, default=5)
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--attn-impl", default="auto")
-    ap.add_argument("--layout", default="unfused", help="param layout (effvla_jax.latency.LAYOUTS): unfused, "
-                    "fused, scan, fused_scan, packed, fused_vec")
+    ap.add_argument("--layout", default="unfused", choices=list(latency.LAYOUTS),
+                    help="param layout (effvla_jax.latency.LAYOUTS)")
     ap.add_argument("--tag", default=None, help="label stored in the record (e.g. the XLA flags tried)")
     ap.add_argument("--trace-dir", default=None, help="where to keep the perfetto trace (default: not kept)")
     ap.add_argument("--out", default=None, help="append the summary as one JSON line to this file")
     a = ap.parse_args(argv)
     if a.calls < 1:
         raise SystemExit("latency_trace: --calls must be >= 1")
-    import jax
-
-    from effvla_jax import latency
-    if a.layout not in latency.LAYOUTS:
-        raise SystemExit(f"latency_trace: unknown --layout {a.layout!r}; known: {', '.join(latency.LAYOUTS)}")
     log_dir = tempfile.mkdtemp(prefix="latency_trace_")
     try:
         trace, wall, path = trace_act(a.substrate, a.scale, a.dtype, a.calls, a.warmup, log_dir, a.attn_impl,
