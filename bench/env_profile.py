@@ -7,11 +7,17 @@ Each part runs `steps` control steps (25 substeps each) over N worlds inside one
   mjx_world    the same, through each world's own model (per-world fixture body_pos / body_quat)
   controller   the JAX OSC controller + RNE bias + gripper, 25 times per step, no physics
   env          BatchedEnv.step without rendering (all of the above + goals + bookkeeping)
-Records: one per part, with env_steps_per_s and ms per control step.
+A part may carry a variant of the bare physics, to see which setting the time hangs on:
+  mjx_shared:graph=NONE|JAX|WARP|WARP_STAGED|WARP_STAGED_EX   CUDA-graph capture mode of the warp FFI calls
+  mjx_shared:iterations=K   solver iteration cap (the scene's is 100; early exit needs graph conditionals)
+  mjx_shared:nocontact      contacts disabled (the share of collision + contact constraints)
+Records: one per part, with env_steps_per_s, ms per control step, and the mean solver iterations,
+contacts and constraint rows per world at the end.
 """
 from __future__ import annotations
 
 import argparse
+import copy
 import datetime
 import json
 import os
@@ -23,7 +29,9 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", "0.5")
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+import mujoco  # noqa: E402
 from mujoco import mjx  # noqa: E402
+from mujoco.mjx.warp import types as mjxw_types  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -34,27 +42,51 @@ from mjx_tasks.batched import BatchedEnv  # noqa: E402
 from mjx_tasks.env import EnvConfig, LiberoEnv  # noqa: E402
 
 PARTS = ("mjx_shared", "mjx_world", "controller", "env")
+VARIANTS = ("graph", "iterations", "nocontact")
 
 
-def _time(fn, arg, repeats: int) -> float:
+def variant_model(env: LiberoEnv, variant: str) -> mjx.Model:
+    """The shared MJX model with one setting changed ("graph=WARP_STAGED", "iterations=10", "nocontact")."""
+    key, _, value = variant.partition("=")
+    if key not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}; choose from {VARIANTS}")
+    m = copy.copy(env.mj_model)
+    graph_mode = None
+    if key == "graph":
+        graph_mode = getattr(mjxw_types.GraphMode, value)
+    elif key == "iterations":
+        m.opt.iterations = int(value)
+    else:
+        m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
+    return mjx.put_model(m, impl="warp", graph_mode=graph_mode)
+
+
+def _time(fn, arg, repeats: int):
+    """Mean seconds per call after one warm-up call, and the last output."""
     jax.block_until_ready(fn(arg))
     t0 = time.perf_counter()
     for _ in range(repeats):
         out = fn(arg)
     jax.block_until_ready(out)
-    return (time.perf_counter() - t0) / repeats
+    return (time.perf_counter() - t0) / repeats, out
 
 
-def part_fn(name: str, benv: BatchedEnv, steps: int, actions: jax.Array):
+def part_fn(part: str, benv: BatchedEnv, steps: int, actions: jax.Array):
+    """A jitted state -> data function running `steps` control steps of one part."""
     env = benv.env
     sub = env.substeps
+    name, _, variant = part.partition(":")
+    if variant and name != "mjx_shared":
+        raise ValueError(f"variants apply to mjx_shared only, got {part!r}")
 
     if name in ("mjx_shared", "mjx_world"):
+        shared = variant_model(env, variant) if variant else env.mx
+
         def world(task, data):
-            mx = env.mx if name == "mjx_shared" else env.world_model(task)
+            mx = shared if name == "mjx_shared" else env.world_model(task)
             return jax.lax.fori_loop(0, sub * steps, lambda i, d: mjx.step(mx, d), data)
 
-        return jax.jit(lambda s: jax.vmap(world)(s.task, s.data).qpos)
+        return jax.jit(lambda s: jax.vmap(world)(s.task, s.data))
     if name == "controller":
         def world_ctrl(state, a):
             q, qd = state.data.qpos[env.arm.qpos_adr], state.data.qvel[env.arm.dof_adr]
@@ -70,12 +102,22 @@ def part_fn(name: str, benv: BatchedEnv, steps: int, actions: jax.Array):
 
             return jax.lax.fori_loop(0, sub * steps, body, (cs, 0.0))[1]
 
-        return jax.jit(lambda s: jax.vmap(world_ctrl)(s, actions[0]))
+        return jax.jit(lambda s: (jax.vmap(world_ctrl)(s, actions[0]), s.data))
     if name == "env":
         def run(s):
-            return jax.lax.scan(lambda s, a: (benv.step(s, a, render=False), None), s, actions)[0].data.qpos
+            return jax.lax.scan(lambda s, a: (benv.step(s, a, render=False), None), s, actions)[0].data
         return jax.jit(run)
     raise ValueError(f"unknown part {name!r}; choose from {PARTS}")
+
+
+def solver_stats(data) -> dict[str, float]:
+    """Mean solver iterations (last substep), contacts and constraint rows per world."""
+    impl = data[-1]._impl if isinstance(data, tuple) else data._impl
+    n = impl.solver_niter.size
+    return {"solver_niter_mean": float(jnp.mean(impl.solver_niter)),
+            "solver_niter_max": int(jnp.max(impl.solver_niter)),
+            "contacts_per_world": float(jnp.ravel(impl.nacon)[0]) / n,
+            "constraints_per_world": float(jnp.mean(impl.nefc))}
 
 
 def main(argv=None) -> None:
@@ -98,9 +140,11 @@ def main(argv=None) -> None:
         actions = 0.3 * jax.random.uniform(jax.random.PRNGKey(1), (a.steps, n, 7), minval=-1.0, maxval=1.0)
         for name in a.parts.split(","):
             t0 = time.perf_counter()
-            dt = _time(part_fn(name, benv, a.steps, actions), state, a.repeats)
+            dt, out = _time(part_fn(name, benv, a.steps, actions), state, a.repeats)
             rec = {**meta, "worlds": n, "part": name, "steps": a.steps, "ms_per_control_step": 1e3 * dt / a.steps,
                    "env_steps_per_s": round(n * a.steps / dt, 1), "wall_s_incl_compile": time.perf_counter() - t0}
+            if name != "controller":
+                rec.update(solver_stats(out))
             print(json.dumps(rec), flush=True)
             if a.out:
                 Path(a.out).parent.mkdir(parents=True, exist_ok=True)

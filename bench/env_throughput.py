@@ -10,6 +10,7 @@ chunking policy reads). env_steps_per_s counts world-steps: worlds x steps / wal
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import json
 import os
@@ -42,9 +43,11 @@ def _time(fn, *args, repeats: int = 3) -> float:
     return (time.perf_counter() - t0) / repeats
 
 
-def bench_worlds(n: int, steps: int, resolution: int, modes: list[str], suite: str, emit) -> None:
+def bench_worlds(n: int, steps: int, resolution: int, modes: list[str], suite: str, emit,
+                 config: EnvConfig | None = None) -> None:
     """Measure every mode at `n` worlds; `emit(record)` is called as soon as each one is measured."""
-    env = LiberoEnv(EnvConfig(suite=suite), num_worlds=n)
+    config = dataclasses.replace(config or EnvConfig(), suite=suite)
+    env = LiberoEnv(config, num_worlds=n)
     benv = BatchedEnv(env, RenderConfig(cameras=("agentview", "wrist"), resolution=resolution))
     tasks = jnp.arange(n) % len(env.task_ids)
     inits = (jnp.arange(n) // len(env.task_ids)) % env.num_init_states
@@ -112,15 +115,19 @@ def main(argv=None) -> None:
     p.add_argument("--resolution", type=int, default=128)
     p.add_argument("--suite", default="libero_spatial")
     p.add_argument("--cpu-steps", type=int, default=200)
+    p.add_argument("--graph-mode", default=None, help="EnvConfig.graph_mode (e.g. WARP_STAGED_EX)")
+    p.add_argument("--solver-iterations", type=int, default=None, help="EnvConfig.solver_iterations")
     p.add_argument("--out", default=None, help="append records to this JSONL file")
     a = p.parse_args(argv)
+    config = EnvConfig(graph_mode=a.graph_mode, solver_iterations=a.solver_iterations)
     # The CPU baseline first, before the GPU holds memory, so every record carries the ratio.
     cpu = cpu_process_rate(a.suite, a.cpu_steps)
     print(f"[bench] one CPU MuJoCo process: {cpu:.1f} control steps/s", file=sys.stderr)
     commit = paths.git_commit()
     meta = {"device": jax.devices()[0].device_kind, "date": datetime.date.today().isoformat(),
             "git_commit": commit, "command": "python bench/env_throughput.py " + " ".join(sys.argv[1:] if argv is None else argv),
-            "scene_edits": scene.DEFAULT_EDITS.tag()}
+            "scene_edits": scene.DEFAULT_EDITS.tag(), "graph_mode": a.graph_mode,
+            "solver_iterations": a.solver_iterations}
 
     def emit(r: dict) -> None:  # written as soon as measured: a later crash loses nothing
         r.update(meta, cpu_process_steps_per_s=round(cpu, 1), ratio_to_cpu_process=round(r["env_steps_per_s"] / cpu, 1))
@@ -131,7 +138,7 @@ def main(argv=None) -> None:
                 f.write(json.dumps(r) + "\n")
 
     for n in [int(x) for x in a.worlds.split(",")]:
-        bench_worlds(n, a.steps, a.resolution, a.modes.split(","), a.suite, emit)
+        bench_worlds(n, a.steps, a.resolution, a.modes.split(","), a.suite, emit, config)
 
 
 if __name__ == "__main__":

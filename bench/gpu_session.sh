@@ -19,7 +19,8 @@ for part in "$@"; do
             nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader ;;
     env:*) python bench/env_throughput.py --worlds "${part#env:}" --out "$RESULTS/env_throughput.jsonl" ;;
     eval) python eval.py --grid libero --suites libero_spatial --policy zero --quiet --out "$RESULTS/eval_default.json" ;;
-    profile:*) python bench/env_profile.py --worlds "${part#profile:}" --out "$RESULTS/env_profile.jsonl" ;;
+    profile:*) python bench/env_profile.py --worlds "${part#profile:}" --out "$RESULTS/env_profile.jsonl" --parts \
+                 "${PROFILE_PARTS:-mjx_shared,mjx_shared:graph=WARP_STAGED_EX,mjx_shared:iterations=20,mjx_shared:nocontact,mjx_world,controller,env}" ;;
     expert:*) python eval.py --grid libero --policy expert --suites "${part#expert:}" --quiet --runs-dir /tmp/runs \
                 --record "$RESULTS/expert.jsonl" --bench-record "$RESULTS/eval_grid.jsonl" --time-budget 420 ;;
     plus:*) python eval.py --policy expert --suites "${part#plus:}" --axes all --levels 1-5 --episodes-per-cell 70 \

@@ -12,6 +12,7 @@ position actuators. Action = [dx, dy, dz, rx, ry, rz, gripper] in [-1, 1] (gripp
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 from dataclasses import dataclass, field
@@ -47,6 +48,12 @@ class EnvConfig:
     # Reproduce robosuite's stale controller state on the first step after a state load (see
     # physics_step); False gives the controller the true state from the start.
     reference_first_step: bool = True
+    # Speed settings of the MJX-warp calls: the CUDA-graph capture mode of warp's FFI calls
+    # (mujoco.mjx.warp.types.GraphMode name; None = MJX's default, WARP on GPU) and a solver iteration
+    # cap (None = the scene's 100, LIBERO's; under JAX the solver runs early exit only where graph
+    # conditionals are captured).
+    graph_mode: str | None = None
+    solver_iterations: int | None = None
 
 
 @jax.tree_util.register_dataclass
@@ -122,7 +129,7 @@ class LiberoEnv:
             raise ValueError(f"init states have {self.init_states.shape[-1]} columns, the scene needs "
                              f"1 + nq + nv = {1 + m.nq + m.nv}")
         self.num_init_states = n
-        self.mx = mjx.put_model(m, impl="warp")
+        self.mx = _put_model(m, config)
         # LIBERO places fixtures at reset by editing body_pos/body_quat, differently per task (export.py
         # records them): every world gets its task's fixture poses as per-world model fields.
         self._body_pos = np.tile(m.body_pos, (len(task_ids), 1, 1)).astype(np.float32)
@@ -292,6 +299,24 @@ class LiberoEnv:
         wxyz = d.xquat[self.hand_body]
         return {"eef_pos": d.site_xpos[self.eef_site], "eef_quat": jnp.concatenate([wxyz[1:], wxyz[:1]]),
                 "gripper_qpos": q[7:9], "joint_pos": q[:7]}
+
+
+def _put_model(m: mujoco.MjModel, config: EnvConfig) -> mjx.Model:
+    """The MJX-warp model with the config's speed settings (the CPU model stays the scene's)."""
+    from mujoco.mjx.warp import types as mjxw_types
+
+    graph_mode = None
+    if config.graph_mode is not None:
+        names = [g.name for g in mjxw_types.GraphMode]
+        if config.graph_mode not in names:
+            raise ValueError(f"graph_mode {config.graph_mode!r} is not one of {names}")
+        graph_mode = mjxw_types.GraphMode[config.graph_mode]
+    if config.solver_iterations is not None:
+        if config.solver_iterations < 1:
+            raise ValueError(f"solver_iterations must be >= 1, got {config.solver_iterations}")
+        m = copy.copy(m)
+        m.opt.iterations = config.solver_iterations
+    return mjx.put_model(m, impl="warp", graph_mode=graph_mode)
 
 
 def _static_geom_poses(m: mujoco.MjModel, body_pos: np.ndarray, body_quat: np.ndarray):

@@ -88,6 +88,10 @@ def test_bad_input_gives_clear_errors(spatial_benv, spatial_env, spatial_reset):
         LiberoEnv(EnvConfig(suite="libero_nope"))
     with pytest.raises(ValueError, match="out of range"):
         LiberoEnv(EnvConfig(suite="libero_spatial", tasks=(12,)))
+    with pytest.raises(ValueError, match="graph_mode 'FAST'"):
+        LiberoEnv(EnvConfig(suite="libero_spatial", graph_mode="FAST"))
+    with pytest.raises(ValueError, match="solver_iterations"):
+        LiberoEnv(EnvConfig(suite="libero_spatial", solver_iterations=0))
     with pytest.raises(ValueError, match=r"shape \(2, 7\)"):
         spatial_benv.step(spatial_reset, jnp.zeros((2, 6)), render=False)
     with pytest.raises(ValueError, match=r"shape \(7,\)"):
@@ -102,6 +106,15 @@ def test_bad_input_gives_clear_errors(spatial_benv, spatial_env, spatial_reset):
     nan_policy = PolicySpec(lambda p, obs, k: jnp.full((2, 8, 7), jnp.nan), name="nan")
     with pytest.raises(ValueError, match="non-finite actions"):
         run_episodes(spatial_benv, nan_policy, [(0, 0), (1, 0)], max_steps=8, show_progress=False)
+
+
+def test_speed_settings_reach_the_mjx_model_only():
+    from mujoco.mjx.warp import types as mjxw_types
+
+    env = LiberoEnv(EnvConfig(suite="libero_spatial", tasks=(0,), graph_mode="NONE", solver_iterations=7),
+                    num_worlds=1)
+    assert env.mx.opt.iterations == 7 and env.mx.opt._impl.graph_mode == mjxw_types.GraphMode.NONE
+    assert env.mj_model.opt.iterations == 100  # the CPU model (reference comparisons) keeps LIBERO's
 
 
 def _world(state, i):
