@@ -11,6 +11,9 @@ A part may carry a variant of the bare physics, to see which setting the time ha
   mjx_shared:graph=NONE|JAX|WARP|WARP_STAGED|WARP_STAGED_EX   CUDA-graph capture mode of the warp FFI calls
   mjx_shared:iterations=K   solver iteration cap (the scene's is 100; early exit needs graph conditionals)
   mjx_shared:nocontact      contacts disabled (the share of collision + contact constraints)
+  mjx_shared:broadphase=SAP_TILE|SAP_SEGMENTED   sweep-and-prune instead of all 14k geom pairs per world
+  mjx_shared:tolerance=T    solver tolerance (the scene's is 1e-8, below float32 resolution)
+  collision    collision detection alone (broadphase + narrowphase), 25 times per step
 Records: one per part, with env_steps_per_s, ms per control step, and the mean solver iterations,
 contacts and constraint rows per world at the end.
 """
@@ -18,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import datetime
 import json
 import os
@@ -31,18 +35,20 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 from mujoco import mjx  # noqa: E402
-from mujoco.mjx.warp import types as mjxw_types  # noqa: E402
+from mujoco.mjx.warp import collision_driver as wp_collision  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from mjx_tasks import arm as arm_lib  # noqa: E402
 from mjx_tasks import paths  # noqa: E402
 from mjx_tasks import controller as osc  # noqa: E402
+from mjx_tasks import env as env_lib  # noqa: E402
 from mjx_tasks.batched import BatchedEnv  # noqa: E402
 from mjx_tasks.env import EnvConfig, LiberoEnv  # noqa: E402
 
-PARTS = ("mjx_shared", "mjx_world", "controller", "env")
-VARIANTS = ("graph", "iterations", "nocontact")
+PARTS = ("mjx_shared", "mjx_world", "collision", "controller", "env")
+# (A dense-Jacobian variant segfaults on warp's CPU backend, mujoco 3.17, so it is not offered.)
+VARIANTS = ("graph", "iterations", "nocontact", "broadphase", "tolerance")
 
 
 def variant_model(env: LiberoEnv, variant: str) -> mjx.Model:
@@ -50,15 +56,17 @@ def variant_model(env: LiberoEnv, variant: str) -> mjx.Model:
     key, _, value = variant.partition("=")
     if key not in VARIANTS:
         raise ValueError(f"unknown variant {variant!r}; choose from {VARIANTS}")
+    if key in ("graph", "broadphase"):
+        cfg = {"graph": "graph_mode"}.get(key, key)
+        return env_lib._put_model(env.mj_model, dataclasses.replace(env.config, **{cfg: value}))
     m = copy.copy(env.mj_model)
-    graph_mode = None
-    if key == "graph":
-        graph_mode = getattr(mjxw_types.GraphMode, value)
-    elif key == "iterations":
+    if key == "iterations":
         m.opt.iterations = int(value)
+    elif key == "tolerance":
+        m.opt.tolerance = float(value)
     else:
         m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
-    return mjx.put_model(m, impl="warp", graph_mode=graph_mode)
+    return mjx.put_model(m, impl="warp")
 
 
 def _time(fn, arg, repeats: int):
@@ -87,6 +95,11 @@ def part_fn(part: str, benv: BatchedEnv, steps: int, actions: jax.Array):
             return jax.lax.fori_loop(0, sub * steps, lambda i, d: mjx.step(mx, d), data)
 
         return jax.jit(lambda s: jax.vmap(world)(s.task, s.data))
+    if name == "collision":
+        def world_collide(data):
+            return jax.lax.fori_loop(0, sub * steps, lambda i, d: wp_collision.collision(env.mx, d), data)
+
+        return jax.jit(lambda s: jax.vmap(world_collide)(s.data))
     if name == "controller":
         def world_ctrl(state, a):
             q, qd = state.data.qpos[env.arm.qpos_adr], state.data.qvel[env.arm.dof_adr]

@@ -117,9 +117,10 @@ def main(argv=None) -> None:
     p.add_argument("--cpu-steps", type=int, default=200)
     p.add_argument("--graph-mode", default=None, help="EnvConfig.graph_mode (e.g. WARP_STAGED_EX)")
     p.add_argument("--solver-iterations", type=int, default=None, help="EnvConfig.solver_iterations")
+    p.add_argument("--broadphase", default=None, help="EnvConfig.broadphase (NXN, SAP_TILE, SAP_SEGMENTED)")
     p.add_argument("--out", default=None, help="append records to this JSONL file")
     a = p.parse_args(argv)
-    config = EnvConfig(graph_mode=a.graph_mode, solver_iterations=a.solver_iterations)
+    config = EnvConfig(graph_mode=a.graph_mode, solver_iterations=a.solver_iterations, broadphase=a.broadphase)
     # The CPU baseline first, before the GPU holds memory, so every record carries the ratio.
     cpu = cpu_process_rate(a.suite, a.cpu_steps)
     print(f"[bench] one CPU MuJoCo process: {cpu:.1f} control steps/s", file=sys.stderr)
@@ -127,7 +128,7 @@ def main(argv=None) -> None:
     meta = {"device": jax.devices()[0].device_kind, "date": datetime.date.today().isoformat(),
             "git_commit": commit, "command": "python bench/env_throughput.py " + " ".join(sys.argv[1:] if argv is None else argv),
             "scene_edits": scene.DEFAULT_EDITS.tag(), "graph_mode": a.graph_mode,
-            "solver_iterations": a.solver_iterations}
+            "solver_iterations": a.solver_iterations, "broadphase": a.broadphase}
 
     def emit(r: dict) -> None:  # written as soon as measured: a later crash loses nothing
         r.update(meta, cpu_process_steps_per_s=round(cpu, 1), ratio_to_cpu_process=round(r["env_steps_per_s"] / cpu, 1))

@@ -17,10 +17,10 @@ for part in "$@"; do
     stage) mkdir -p /tmp/carry && cp .carry/*.tar.xz /tmp/carry/ 2>/dev/null; ls /tmp/carry ;;
     unpack) for p in .carry/*.tar.xz /tmp/carry/*.tar.xz; do [ -f "$p" ] && python -m mjx_tasks.carry unpack "$p"; done
             nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader ;;
-    env:*) python bench/env_throughput.py --worlds "${part#env:}" --out "$RESULTS/env_throughput.jsonl" ;;
+    env:*) python bench/env_throughput.py --worlds "${part#env:}" --out "$RESULTS/env_throughput.jsonl" ${ENV_FLAGS:-} ;;
     eval) python eval.py --grid libero --suites libero_spatial --policy zero --quiet --out "$RESULTS/eval_default.json" ;;
     profile:*) python bench/env_profile.py --worlds "${part#profile:}" --out "$RESULTS/env_profile.jsonl" --parts \
-                 "${PROFILE_PARTS:-mjx_shared,mjx_shared:graph=WARP_STAGED_EX,mjx_shared:iterations=20,mjx_shared:nocontact,mjx_world,controller,env}" ;;
+                 "${PROFILE_PARTS:-mjx_shared,mjx_shared:broadphase=SAP_TILE,mjx_shared:broadphase=SAP_SEGMENTED,mjx_shared:tolerance=1e-6,collision,controller,env}" ;;
     expert:*) python eval.py --grid libero --policy expert --suites "${part#expert:}" --quiet --runs-dir /tmp/runs \
                 --record "$RESULTS/expert.jsonl" --bench-record "$RESULTS/eval_grid.jsonl" --time-budget 420 ;;
     plus:*) python eval.py --policy expert --suites "${part#plus:}" --axes all --levels 1-5 --episodes-per-cell 70 \

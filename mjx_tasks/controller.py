@@ -84,6 +84,30 @@ def orientation_error(desired: jax.Array, current: jax.Array) -> jax.Array:
     return 0.5 * jnp.sum(jnp.cross(current.T, desired.T), axis=0)
 
 
+def spd_inverse(a: jax.Array, floor: float = 1e-12) -> jax.Array:
+    """Inverse of a small symmetric positive-definite matrix by an unrolled Cholesky factorisation.
+
+    Elementwise ops only, so under vmap XLA fuses the whole thing into a few kernels; jnp.linalg.inv and
+    pinv become batched solver library calls on GPU (pinv an SVD), once per substep. For the
+    well-conditioned operational-space matrices here it equals robosuite's pinv to float rounding; a
+    pivot below `floor` (a singular matrix) is clamped instead of producing NaN."""
+    n = a.shape[-1]
+    L = [[None] * n for _ in range(n)]
+    for j in range(n):
+        d = jnp.sqrt(jnp.maximum(a[j, j] - sum(L[j][k] * L[j][k] for k in range(j)), floor))
+        L[j][j] = d
+        for i in range(j + 1, n):
+            L[i][j] = (a[i, j] - sum(L[i][k] * L[j][k] for k in range(j))) / d
+    # W = L^-1 by forward substitution (lower triangular), then A^-1 = W^T W.
+    W = [[jnp.zeros((), a.dtype)] * n for _ in range(n)]
+    for i in range(n):
+        W[i][i] = 1.0 / L[i][i]
+        for j in range(i):
+            W[i][j] = -sum(L[i][k] * W[k][j] for k in range(j, i)) * W[i][i]
+    w = jnp.stack([jnp.stack(row) for row in W])
+    return jnp.einsum("ki,kj->ij", w, w)
+
+
 def arm_torques(p: OSCParams, s: OSCState, q_robot: jax.Array, qd_robot: jax.Array,
                 nullspace_target: jax.Array, bias: jax.Array | None = None) -> jax.Array:
     """Joint torques at the state (q_robot, qd_robot) the controller sees; `bias` (qfrc_bias on the arm)
@@ -97,11 +121,12 @@ def arm_torques(p: OSCParams, s: OSCState, q_robot: jax.Array, qd_robot: jax.Arr
         bias = arm_lib.bias_force(p.arm, q_robot, qd_robot)[:n]
     force = p.kp[:3] * (s.goal_pos - pos) - p.kd[:3] * (jp @ qd)
     torque = p.kp[3:] * orientation_error(s.goal_rot, rot) - p.kd[3:] * (jr @ qd)
-    m_inv = jnp.linalg.inv(M)
+    # robosuite: inv(M), then pinv of the three operational-space inertias (all SPD here).
+    m_inv = spd_inverse(M)
     j_full = jnp.concatenate([jp, jr])
-    lam_full = jnp.linalg.pinv(j_full @ m_inv @ j_full.T)
-    lam_pos = jnp.linalg.pinv(jp @ m_inv @ jp.T)
-    lam_ori = jnp.linalg.pinv(jr @ m_inv @ jr.T)
+    lam_full = spd_inverse(j_full @ m_inv @ j_full.T)
+    lam_pos = spd_inverse(jp @ m_inv @ jp.T)
+    lam_ori = spd_inverse(jr @ m_inv @ jr.T)
     wrench = jnp.concatenate([lam_pos @ force, lam_ori @ torque])
     tau = j_full.T @ wrench + bias
     # Nullspace posture torques (robosuite's nullspace_torques with joint_kp = 10).

@@ -51,9 +51,12 @@ class EnvConfig:
     # Speed settings of the MJX-warp calls: the CUDA-graph capture mode of warp's FFI calls
     # (mujoco.mjx.warp.types.GraphMode name; None = MJX's default, WARP on GPU) and a solver iteration
     # cap (None = the scene's 100, LIBERO's; under JAX the solver runs early exit only where graph
-    # conditionals are captured).
+    # conditionals are captured), and the collision broadphase (mujoco_warp BroadphaseType name: NXN, the
+    # default below 250k candidate pairs, tests all 14k filtered geom pairs of a LIBERO scene per world;
+    # SAP_TILE / SAP_SEGMENTED sweep and prune; the contacts found are the same).
     graph_mode: str | None = None
     solver_iterations: int | None = None
+    broadphase: str | None = None
 
 
 @jax.tree_util.register_dataclass
@@ -316,7 +319,15 @@ def _put_model(m: mujoco.MjModel, config: EnvConfig) -> mjx.Model:
             raise ValueError(f"solver_iterations must be >= 1, got {config.solver_iterations}")
         m = copy.copy(m)
         m.opt.iterations = config.solver_iterations
-    return mjx.put_model(m, impl="warp", graph_mode=graph_mode)
+    mx = mjx.put_model(m, impl="warp", graph_mode=graph_mode)
+    if config.broadphase is not None:
+        from mujoco.mjx.third_party import mujoco_warp as mjw
+
+        names = [b.name for b in mjw.BroadphaseType]
+        if config.broadphase not in names:
+            raise ValueError(f"broadphase {config.broadphase!r} is not one of {names}")
+        mx = mx.tree_replace({"opt._impl.broadphase": int(mjw.BroadphaseType[config.broadphase])})
+    return mx
 
 
 def _static_geom_poses(m: mujoco.MjModel, body_pos: np.ndarray, body_quat: np.ndarray):

@@ -90,6 +90,8 @@ def test_bad_input_gives_clear_errors(spatial_benv, spatial_env, spatial_reset):
         LiberoEnv(EnvConfig(suite="libero_spatial", tasks=(12,)))
     with pytest.raises(ValueError, match="graph_mode 'FAST'"):
         LiberoEnv(EnvConfig(suite="libero_spatial", graph_mode="FAST"))
+    with pytest.raises(ValueError, match="broadphase 'SAP'"):
+        LiberoEnv(EnvConfig(suite="libero_spatial", broadphase="SAP"))
     with pytest.raises(ValueError, match="solver_iterations"):
         LiberoEnv(EnvConfig(suite="libero_spatial", solver_iterations=0))
     with pytest.raises(ValueError, match=r"shape \(2, 7\)"):
@@ -111,10 +113,26 @@ def test_bad_input_gives_clear_errors(spatial_benv, spatial_env, spatial_reset):
 def test_speed_settings_reach_the_mjx_model_only():
     from mujoco.mjx.warp import types as mjxw_types
 
-    env = LiberoEnv(EnvConfig(suite="libero_spatial", tasks=(0,), graph_mode="NONE", solver_iterations=7),
-                    num_worlds=1)
+    env = LiberoEnv(EnvConfig(suite="libero_spatial", tasks=(0,), graph_mode="NONE", solver_iterations=7,
+                              broadphase="SAP_TILE"), num_worlds=1)
     assert env.mx.opt.iterations == 7 and env.mx.opt._impl.graph_mode == mjxw_types.GraphMode.NONE
+    assert env.mx.opt._impl.broadphase == 1  # mujoco_warp BroadphaseType.SAP_TILE
     assert env.mj_model.opt.iterations == 100  # the CPU model (reference comparisons) keeps LIBERO's
+
+
+def test_sweep_and_prune_finds_the_same_contacts(spatial_env, spatial_reset):
+    from mujoco import mjx
+
+    from mjx_tasks import env as env_lib
+
+    sap = env_lib._put_model(spatial_env.mj_model, dataclasses.replace(spatial_env.config, broadphase="SAP_TILE"))
+
+    def substeps(mx, data):
+        return jax.vmap(lambda d: jax.lax.fori_loop(0, 5, lambda i, x: mjx.step(mx, x), d))(data)
+
+    a, b = (jax.jit(substeps, static_argnums=())(mx, spatial_reset.data) for mx in (spatial_env.mx, sap))
+    assert int(a._impl.nacon.ravel()[0]) == int(b._impl.nacon.ravel()[0]) > 40  # objects resting on the table
+    np.testing.assert_allclose(np.asarray(a.qpos), np.asarray(b.qpos), atol=1e-6)  # contact order may differ
 
 
 def _world(state, i):
