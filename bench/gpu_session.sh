@@ -21,9 +21,10 @@ for part in "$@"; do
     eval) python eval.py --grid libero --suites libero_spatial --policy zero --quiet --out "$RESULTS/eval_default.json" ;;
     profile:*) python bench/env_profile.py --worlds "${part#profile:}" --out "$RESULTS/env_profile.jsonl" --parts \
                  "${PROFILE_PARTS:-mjx_shared,mjx_shared:broadphase=SAP_TILE,mjx_shared:broadphase=SAP_SEGMENTED,mjx_shared:tolerance=1e-6,collision,controller,env}" ;;
-    expert:*) python eval.py --grid libero --policy expert --suites "${part#expert:}" --quiet --runs-dir /tmp/runs \
+    # TASKS (e.g. TASKS=0-3) restricts expert / plus parts to the tasks whose packs this machine has.
+    expert:*) python eval.py --grid libero --policy expert --suites "${part#expert:}" ${TASKS:+--tasks $TASKS} --quiet --runs-dir /tmp/runs \
                 --record "$RESULTS/expert.jsonl" --bench-record "$RESULTS/eval_grid.jsonl" --time-budget 420 ;;
-    plus:*) python eval.py --policy expert --suites "${part#plus:}" --axes all --levels 1-5 --episodes-per-cell 70 \
+    plus:*) python eval.py --policy expert --suites "${part#plus:}" ${TASKS:+--tasks $TASKS} --axes all --levels 1-5 --episodes-per-cell 70 \
               --quiet --runs-dir /tmp/runs --name plus-expert --bench-record "$RESULTS/eval_grid.jsonl" --time-budget 420
             cp -r /tmp/runs/plus-expert "$RESULTS/" ;;
     latency:effvla) python eval.py latency --substrate effvla --scale l/l/l --dtype bf16 --prefix \
