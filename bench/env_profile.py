@@ -56,17 +56,20 @@ def variant_model(env: LiberoEnv, variant: str) -> mjx.Model:
     key, _, value = variant.partition("=")
     if key not in VARIANTS:
         raise ValueError(f"unknown variant {variant!r}; choose from {VARIANTS}")
-    if key in ("graph", "broadphase"):
-        cfg = {"graph": "graph_mode"}.get(key, key)
-        return env_lib._put_model(env.mj_model, dataclasses.replace(env.config, **{cfg: value}))
-    m = copy.copy(env.mj_model)
-    if key == "iterations":
-        m.opt.iterations = int(value)
-    elif key == "tolerance":
-        m.opt.tolerance = float(value)
+    config, m = env.config, env.mj_model
+    if key == "graph":
+        config = dataclasses.replace(config, graph_mode=value)
+    elif key == "iterations":
+        config = dataclasses.replace(config, solver_iterations=int(value))
+    elif key == "broadphase":
+        config = dataclasses.replace(config, broadphase=value)
     else:
-        m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
-    return mjx.put_model(m, impl="warp")
+        m = copy.copy(m)
+        if key == "tolerance":
+            m.opt.tolerance = float(value)
+        else:
+            m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
+    return env_lib.put_warp_model(m, config)
 
 
 def _time(fn, arg, repeats: int):
@@ -80,7 +83,8 @@ def _time(fn, arg, repeats: int):
 
 
 def part_fn(part: str, benv: BatchedEnv, steps: int, actions: jax.Array):
-    """A jitted state -> data function running `steps` control steps of one part."""
+    """A jitted function of the state running `steps` control steps of one part (its output: the data,
+    or for the controller a checksum of its torques)."""
     env = benv.env
     sub = env.substeps
     name, _, variant = part.partition(":")
@@ -115,7 +119,7 @@ def part_fn(part: str, benv: BatchedEnv, steps: int, actions: jax.Array):
 
             return jax.lax.fori_loop(0, sub * steps, body, (cs, 0.0))[1]
 
-        return jax.jit(lambda s: (jax.vmap(world_ctrl)(s, actions[0]), s.data))
+        return jax.jit(lambda s: jax.vmap(world_ctrl)(s, actions[0]))
     if name == "env":
         def run(s):
             return jax.lax.scan(lambda s, a: (benv.step(s, a, render=False), None), s, actions)[0].data
@@ -123,14 +127,16 @@ def part_fn(part: str, benv: BatchedEnv, steps: int, actions: jax.Array):
     raise ValueError(f"unknown part {name!r}; choose from {PARTS}")
 
 
-def solver_stats(data) -> dict[str, float]:
-    """Mean solver iterations (last substep), contacts and constraint rows per world."""
-    impl = data[-1]._impl if isinstance(data, tuple) else data._impl
-    n = impl.solver_niter.size
-    return {"solver_niter_mean": float(jnp.mean(impl.solver_niter)),
-            "solver_niter_max": int(jnp.max(impl.solver_niter)),
-            "contacts_per_world": float(jnp.ravel(impl.nacon)[0]) / n,
-            "constraints_per_world": float(jnp.mean(impl.nefc))}
+def physics_stats(data, solved: bool = True) -> dict[str, float]:
+    """Contacts per world at the end and, where the part ran the solver, its iterations (last substep) and
+    constraint rows per world."""
+    impl = data._impl
+    stats = {"contacts_per_world": float(jnp.ravel(impl.nacon)[0]) / impl.solver_niter.size}
+    if solved:
+        stats.update(solver_niter_mean=float(jnp.mean(impl.solver_niter)),
+                     solver_niter_max=int(jnp.max(impl.solver_niter)),
+                     constraints_per_world=float(jnp.mean(impl.nefc)))
+    return stats
 
 
 def main(argv=None) -> None:
@@ -156,8 +162,8 @@ def main(argv=None) -> None:
             dt, out = _time(part_fn(name, benv, a.steps, actions), state, a.repeats)
             rec = {**meta, "worlds": n, "part": name, "steps": a.steps, "ms_per_control_step": 1e3 * dt / a.steps,
                    "env_steps_per_s": round(n * a.steps / dt, 1), "wall_s_incl_compile": time.perf_counter() - t0}
-            if name != "controller":
-                rec.update(solver_stats(out))
+            if not name.startswith("controller"):
+                rec.update(physics_stats(out, solved=not name.startswith("collision")))
             print(json.dumps(rec), flush=True)
             if a.out:
                 Path(a.out).parent.mkdir(parents=True, exist_ok=True)

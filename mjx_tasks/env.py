@@ -48,12 +48,14 @@ class EnvConfig:
     # Reproduce robosuite's stale controller state on the first step after a state load (see
     # physics_step); False gives the controller the true state from the start.
     reference_first_step: bool = True
-    # Speed settings of the MJX-warp calls: the CUDA-graph capture mode of warp's FFI calls
-    # (mujoco.mjx.warp.types.GraphMode name; None = MJX's default, WARP on GPU) and a solver iteration
-    # cap (None = the scene's 100, LIBERO's; under JAX the solver runs early exit only where graph
-    # conditionals are captured), and the collision broadphase (mujoco_warp BroadphaseType name: NXN, the
-    # default below 250k candidate pairs, tests all 14k filtered geom pairs of a LIBERO scene per world;
-    # SAP_TILE / SAP_SEGMENTED sweep and prune; the contacts found are the same).
+    # Speed settings of the MJX-warp model (the CPU model keeps the scene's); None = the default.
+    # graph_mode: CUDA-graph capture of warp's FFI calls (mujoco.mjx.warp.types.GraphMode name; MJX's
+    #   default is WARP on GPU).
+    # solver_iterations: cap on the solver (the scene's is 100, LIBERO's; it exits early where CUDA
+    #   graph conditionals are captured).
+    # broadphase: mujoco_warp BroadphaseType name. NXN (the default below 250k candidate pairs) tests all
+    #   14k filtered geom pairs of a LIBERO scene per world; SAP_TILE / SAP_SEGMENTED sweep and prune and
+    #   find the same contacts.
     graph_mode: str | None = None
     solver_iterations: int | None = None
     broadphase: str | None = None
@@ -132,7 +134,7 @@ class LiberoEnv:
             raise ValueError(f"init states have {self.init_states.shape[-1]} columns, the scene needs "
                              f"1 + nq + nv = {1 + m.nq + m.nv}")
         self.num_init_states = n
-        self.mx = _put_model(m, config)
+        self.mx = put_warp_model(m, config)
         # LIBERO places fixtures at reset by editing body_pos/body_quat, differently per task (export.py
         # records them): every world gets its task's fixture poses as per-world model fields.
         self._body_pos = np.tile(m.body_pos, (len(task_ids), 1, 1)).astype(np.float32)
@@ -304,8 +306,8 @@ class LiberoEnv:
                 "gripper_qpos": q[7:9], "joint_pos": q[:7]}
 
 
-def _put_model(m: mujoco.MjModel, config: EnvConfig) -> mjx.Model:
-    """The MJX-warp model with the config's speed settings (the CPU model stays the scene's)."""
+def put_warp_model(m: mujoco.MjModel, config: EnvConfig) -> mjx.Model:
+    """The MJX-warp model of `m` with the config's speed settings (`m` itself is left as it is)."""
     from mujoco.mjx.warp import types as mjxw_types
 
     graph_mode = None

@@ -123,14 +123,14 @@ def test_speed_settings_reach_the_mjx_model_only():
 def test_sweep_and_prune_finds_the_same_contacts(spatial_env, spatial_reset):
     from mujoco import mjx
 
-    from mjx_tasks import env as env_lib
+    from mjx_tasks.env import put_warp_model
 
-    sap = env_lib._put_model(spatial_env.mj_model, dataclasses.replace(spatial_env.config, broadphase="SAP_TILE"))
+    sap = put_warp_model(spatial_env.mj_model, dataclasses.replace(spatial_env.config, broadphase="SAP_TILE"))
 
     def substeps(mx, data):
         return jax.vmap(lambda d: jax.lax.fori_loop(0, 5, lambda i, x: mjx.step(mx, x), d))(data)
 
-    a, b = (jax.jit(substeps, static_argnums=())(mx, spatial_reset.data) for mx in (spatial_env.mx, sap))
+    a, b = (jax.jit(substeps)(mx, spatial_reset.data) for mx in (spatial_env.mx, sap))
     assert int(a._impl.nacon.ravel()[0]) == int(b._impl.nacon.ravel()[0]) > 40  # objects resting on the table
     np.testing.assert_allclose(np.asarray(a.qpos), np.asarray(b.qpos), atol=1e-6)  # contact order may differ
 
