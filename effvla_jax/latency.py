@@ -251,8 +251,9 @@ def profile_prefix(cfg: policy.PolicyConfig, dtype: str = "bfloat16", runs: int 
 def parse_layouts(args: argparse.Namespace) -> list[str]:
     """--layouts, else the one layout --fuse-projections / --scan-layers name."""
     if not args.layouts:
-        return [("fused_" if args.fuse_projections else "") + "scan" if args.scan_layers
-                else "fused" if args.fuse_projections else "unfused"]
+        if args.scan_layers:
+            return ["fused_scan" if args.fuse_projections else "scan"]
+        return ["fused" if args.fuse_projections else "unfused"]
     names = [n for n in args.layouts.split(",") if n]
     bad = [n for n in names if n not in LAYOUTS]
     if bad or not names:
