@@ -12,7 +12,7 @@ A part may carry a variant of the bare physics, to see which setting the time ha
   mjx_shared:iterations=K   solver iteration cap (the scene's is 100; early exit needs graph conditionals)
   mjx_shared:nocontact      contacts disabled (the share of collision + contact constraints)
   mjx_shared:broadphase=SAP_TILE|SAP_SEGMENTED   sweep-and-prune instead of all 14k geom pairs per world
-  mjx_shared:tolerance=T    solver tolerance (the scene's is 1e-8, below float32 resolution)
+  mjx_shared:tolerance=T    solver tolerance (the scene's is 1e-8; mujoco_warp raises anything below 1e-6 to 1e-6)
   collision    collision detection alone (broadphase + narrowphase), 25 times per step
 Records: one per part, with env_steps_per_s, ms per control step, and the mean solver iterations,
 contacts and constraint rows per world at the end.

@@ -20,13 +20,19 @@ for part in "$@"; do
     env:*) python bench/env_throughput.py --worlds "${part#env:}" --out "$RESULTS/env_throughput.jsonl" ${ENV_FLAGS:-} ;;
     eval) python eval.py --grid libero --suites libero_spatial --policy zero --quiet --out "$RESULTS/eval_default.json" ;;
     profile:*) python bench/env_profile.py --worlds "${part#profile:}" --out "$RESULTS/env_profile.jsonl" --parts \
-                 "${PROFILE_PARTS:-mjx_shared,mjx_shared:broadphase=SAP_TILE,mjx_shared:broadphase=SAP_SEGMENTED,mjx_shared:tolerance=1e-6,collision,controller,env}" ;;
-    # TASKS (e.g. TASKS=0-3) restricts expert / plus parts to the tasks whose packs this machine has.
+                 "${PROFILE_PARTS:-mjx_shared,mjx_shared:broadphase=SAP_TILE,mjx_shared:broadphase=SAP_SEGMENTED,collision,controller,env}" ;;
+    # trace:N: per-function time of one mujoco_warp substep at N worlds, for each of TRACE_VARIANTS.
+    trace:*) python bench/warp_trace.py --worlds "${part#trace:}" --out "$RESULTS/warp_trace.jsonl" --variants \
+               "${TRACE_VARIANTS:-base,opt.broadphase=SAP_TILE,nconmax=128;njmax=384,opt.solver=CG,opt.cone=PYRAMIDAL,opt.disableflags=CONTACT}" ;;
+    # TASKS (e.g. TASKS=0-3) restricts expert / plus parts to the tasks whose packs this machine has; for plus
+    # set EPISODES=7*ntasks so every task gets the 7 episodes per cell of the full grid (bench/plus_records.py
+    # pools the runs of one suite).
     expert:*) python eval.py --grid libero --policy expert --suites "${part#expert:}" ${TASKS:+--tasks $TASKS} --quiet --runs-dir /tmp/runs \
                 --record "$RESULTS/expert.jsonl" --bench-record "$RESULTS/eval_grid.jsonl" --time-budget 420 ;;
-    plus:*) python eval.py --policy expert --suites "${part#plus:}" ${TASKS:+--tasks $TASKS} --axes all --levels 1-5 --episodes-per-cell 70 \
-              --quiet --runs-dir /tmp/runs --name plus-expert --bench-record "$RESULTS/eval_grid.jsonl" --time-budget 420
-            cp -r /tmp/runs/plus-expert "$RESULTS/" ;;
+    plus:*) python eval.py --policy expert --suites "${part#plus:}" ${TASKS:+--tasks $TASKS} --axes all --levels 1-5 --episodes-per-cell "${EPISODES:-70}" \
+              --quiet --runs-dir /tmp/runs --name "plus-expert-${part#plus:}${TASKS:+-$TASKS}" --bench-record "$RESULTS/eval_grid.jsonl" \
+              --time-budget 420
+            cp -r "/tmp/runs/plus-expert-${part#plus:}${TASKS:+-$TASKS}" "$RESULTS/" ;;
     latency:effvla) python eval.py latency --substrate effvla --scale l/l/l --dtype bf16 --prefix \
                       --out "$RESULTS/latency.jsonl" ;;
     latency:torch) python bench/latency_torch.py --out "$RESULTS/latency.jsonl" ;;

@@ -1,0 +1,92 @@
+"""Bench records of LIBERO-Plus cells, pooled over runs that each covered some of a suite's tasks.
+
+    python bench/plus_records.py RUN_DIR [RUN_DIR ...] --out bench/results/plus_expert.jsonl \
+        [--git-commit SHA]
+
+A suite whose scenes do not fit one device call (libero_object: one scene per task) runs as several
+`eval.py --tasks A-B --episodes-per-cell 7*(B-A+1)` calls; perturbations are keyed by (seed, task,
+episode index), so the pooled cells are the cells a single run over all tasks gives. Each output line is
+one (suite, axis, level) cell with the pooled episodes and success rate; a task present in two runs of
+one cell is an error (it would count twice). Prints the per-axis and per-level table.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def load_cells(run_dirs: list[Path]) -> list[dict]:
+    cells = []
+    for d in run_dirs:
+        path = d / "cells.jsonl"
+        if not path.exists():
+            raise FileNotFoundError(f"{path} not found: is {d} a runs/<name> directory of eval.py?")
+        config = json.loads((d / "config.json").read_text()) if (d / "config.json").exists() else {}
+        for line in path.read_text().splitlines():
+            if line.strip():
+                cells.append({**json.loads(line), "command": config.get("command")})
+    return cells
+
+
+def pool(cells: list[dict]) -> dict[str, dict]:
+    """Cells with the same id merged: per-task counts joined (disjoint tasks only), totals summed."""
+    out: dict[str, dict] = {}
+    for c in cells:
+        p = out.setdefault(c["cell"], {"cell": c["cell"], "suite": c["suite"], "axis": c["axis"], "level": c["level"],
+                                       "policy": c["policy"], "per_task": {}, "commands": [], "wall_s": 0.0,
+                                       "device": c["device"], "date": c["date"]})
+        overlap = set(p["per_task"]) & set(c["per_task"])
+        if overlap:
+            raise ValueError(f"cell {c['cell']}: tasks {sorted(overlap, key=int)} appear in two runs")
+        if c["policy"] != p["policy"] or c["device"] != p["device"]:
+            raise ValueError(f"cell {c['cell']}: runs disagree on policy or device "
+                             f"({p['policy']}/{p['device']} vs {c['policy']}/{c['device']})")
+        p["per_task"].update(c["per_task"])
+        p["wall_s"] += c["wall_s"]
+        if c["command"] and c["command"] not in p["commands"]:
+            p["commands"].append(c["command"])
+    for p in out.values():
+        p["episodes"] = sum(n for n, _ in p["per_task"].values())  # per_task: [episodes, successes]
+        p["successes"] = sum(s for _, s in p["per_task"].values())
+        p["success_rate"] = p["successes"] / p["episodes"] if p["episodes"] else 0.0
+    return out
+
+
+def table(pooled: dict[str, dict]) -> str:
+    rows = {}
+    for p in pooled.values():
+        rows.setdefault((p["suite"], p["axis"]), {})[p["level"]] = p
+    levels = sorted({p["level"] for p in pooled.values()})
+    lines = ["| suite | axis | " + " | ".join(f"L{lv}" for lv in levels) + " | all |",
+             "|---" * (len(levels) + 3) + "|"]
+    for (suite, axis), by_level in sorted(rows.items()):
+        s = sum(p["successes"] for p in by_level.values())
+        n = sum(p["episodes"] for p in by_level.values())
+        cells = [f"{100 * by_level[lv]['success_rate']:.1f}" if lv in by_level else "-" for lv in levels]
+        lines.append(f"| {suite} | {axis} | " + " | ".join(cells) + f" | {100 * s / max(n, 1):.1f} ({n}) |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("runs", nargs="+", type=Path)
+    p.add_argument("--out", default=None)
+    p.add_argument("--git-commit", default=None, help="the commit that ran (the device copy's .git may be stale)")
+    a = p.parse_args(argv)
+    pooled = pool(load_cells(a.runs))
+    print(table(pooled))
+    if a.out:
+        with open(a.out, "a") as f:
+            for p_ in sorted(pooled.values(), key=lambda r: r["cell"]):
+                rec = {k: p_[k] for k in ("cell", "suite", "axis", "level", "episodes", "successes", "success_rate",
+                                          "policy", "per_task", "device", "date", "wall_s", "commands")}
+                if a.git_commit:
+                    rec["git_commit"] = a.git_commit
+                f.write(json.dumps(rec) + "\n")
+        print(f"{len(pooled)} cells appended to {a.out}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,141 @@
+"""Per-function GPU time of one MuJoCo-Warp physics substep on a LIBERO scene, straight through mujoco_warp
+(no JAX): where the 400 ms of a 4096-world control step go, function by function.
+
+    python bench/warp_trace.py --worlds 4096 --variants base,opt.broadphase=SAP_TILE --out bench/results/warp_trace.jsonl
+
+The state is task 0's init state 0 with its fixture placement, settled for 0.6 s on CPU MuJoCo with the
+arm held by gravity compensation (ctrl = bias torques), the same in every world. One `mjw.step` is captured as a CUDA graph with
+mujoco_warp's EventTracer inside (as its testspeed tool does); the record holds the mean ms per substep of
+every traced function (nested names joined by '/'), the wall ms per substep, env_steps_per_s for the
+env's 25 substeps, and contacts / constraint rows per world.
+A variant is `base` or `;`-joined mujoco_warp overrides (`opt.solver=CG;opt.cone=PYRAMIDAL`), or
+`nconmax=K` / `njmax=K` for the per-world buffer sizes (the env's are 256 / 768).
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import sys
+import time
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import warp as wp
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from mujoco.mjx.third_party import mujoco_warp as mjw  # noqa: E402
+from mujoco.mjx.third_party.mujoco_warp._src import io as mjw_io  # noqa: E402
+from mujoco.mjx.third_party.mujoco_warp._src import warp_util  # noqa: E402
+
+from mjx_tasks import paths, scene  # noqa: E402
+from mjx_tasks.env import EnvConfig, _load_task  # noqa: E402
+
+
+def held_state(suite: str, task: int, settle_substeps: int = 300) -> tuple[mujoco.MjModel, mujoco.MjData]:
+    """The scene with `task`'s fixtures, its init state 0 settled on CPU MuJoCo, ctrl holding the arm."""
+    spec = _load_task(suite, task)
+    m = scene.with_fixture_poses(scene.load_model(spec["scene"], EnvConfig().edits), spec.get("fixture_poses", {}))
+    flat = np.load(paths.task_dir(suite) / f"{task:02d}_init.npy")[0]
+    d = mujoco.MjData(m)
+    d.qpos[:], d.qvel[:] = flat[1:1 + m.nq], flat[1 + m.nq:1 + m.nq + m.nv]
+    mujoco.mj_forward(m, d)
+    hold_q = d.qpos.copy()
+    for _ in range(settle_substeps):  # the stored states hold objects above the table; let them land
+        for a in range(m.nu):  # torque motors on the arm: gravity compensation; position actuators: hold
+            j = m.actuator_trnid[a, 0]
+            if m.actuator_gainprm[a, 0] == 1.0 and m.actuator_biastype[a] == 0:
+                d.ctrl[a] = d.qfrc_bias[m.jnt_dofadr[j]]
+            else:
+                d.ctrl[a] = hold_q[m.jnt_qposadr[j]]
+        mujoco.mj_step(m, d)
+    return m, d
+
+
+def flatten(trace: dict, prefix: str = "") -> dict[str, list[float]]:
+    """EventTracer's nested {name: (times, sub)} as {"a/b": times}."""
+    out = {}
+    for name, (times, sub) in trace.items():
+        key = f"{prefix}{name}"
+        out[key] = list(times)
+        out.update(flatten(sub, key + "/"))
+    return out
+
+
+def measure(m: mujoco.MjModel, d: mujoco.MjData, worlds: int, variant: str, steps: int,
+            substeps: int) -> dict:
+    nconmax, njmax, overrides = 256, 768, []
+    if variant != "base":
+        for item in variant.split(";"):
+            key, _, value = item.partition("=")
+            if key == "nconmax":
+                nconmax = int(value)
+            elif key == "njmax":
+                njmax = int(value)
+            else:
+                overrides.append(item)
+    mx = mjw.put_model(m)
+    if overrides:
+        mjw_io.override_model(mx, overrides)
+    dx = mjw.put_data(m, d, nworld=worlds, nconmax=nconmax, njmax=njmax)
+    cuda = wp.get_device().is_cuda
+    sums: dict[str, float] = {}
+    with warp_util.EventTracer(enabled=cuda) as tracer:
+        t0 = time.perf_counter()
+        if cuda:
+            with wp.ScopedCapture() as capture:
+                mjw.step(mx, dx)
+            run = lambda: wp.capture_launch(capture.graph)  # noqa: E731
+        else:
+            run = lambda: mjw.step(mx, dx)  # noqa: E731
+        run()
+        wp.synchronize()
+        compile_s = time.perf_counter() - t0
+        wall = 0.0
+        for _ in range(steps):
+            t = time.perf_counter()
+            run()
+            wp.synchronize()
+            wall += time.perf_counter() - t
+            for k, v in flatten(tracer.trace()).items():
+                sums[k] = sums.get(k, 0.0) + sum(v)
+    ms = wall / steps * 1e3
+    nacon = int(dx.nacon.numpy()[0])
+    return {"variant": variant, "worlds": worlds, "steps": steps, "compile_s": round(compile_s, 1),
+            "ms_per_substep": round(ms, 3), "env_steps_per_s": round(worlds / (substeps * ms * 1e-3), 1),
+            "contacts_per_world": nacon / worlds, "constraints_per_world": float(dx.nefc.numpy().mean()),
+            "solver_niter_mean": float(dx.solver_niter.numpy().mean()),
+            "functions_ms": {k: round(v / steps, 4) for k, v in sums.items()}}
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--worlds", type=int, default=4096)
+    p.add_argument("--variants", default="base", help="comma-separated; see the module docstring")
+    p.add_argument("--steps", type=int, default=20, help="substeps timed per variant")
+    p.add_argument("--suite", default="libero_spatial")
+    p.add_argument("--task", type=int, default=0)
+    p.add_argument("--out", default=None)
+    a = p.parse_args(argv)
+    wp.init()
+    m, d = held_state(a.suite, a.task)
+    substeps = int(round(0.05 / m.opt.timestep))
+    meta = {"device": wp.get_device().name, "date": datetime.date.today().isoformat(),
+            "git_commit": paths.git_commit(), "suite": a.suite, "task": a.task,
+            "command": "python bench/warp_trace.py " + " ".join(sys.argv[1:] if argv is None else argv)}
+    for variant in a.variants.split(","):
+        rec = {**meta, **measure(m, d, a.worlds, variant, a.steps, substeps)}
+        top = sorted(rec["functions_ms"].items(), key=lambda kv: -kv[1])[:12]
+        print(json.dumps({k: v for k, v in rec.items() if k != "functions_ms"}), flush=True)
+        for k, v in top:
+            print(f"   {v:9.3f} ms  {k}", flush=True)
+        if a.out:
+            Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+            with open(a.out, "a") as f:
+                f.write(json.dumps(rec) + "\n")
+
+
+if __name__ == "__main__":
+    main()
