@@ -13,9 +13,12 @@ A part may carry a variant of the bare physics, to see which setting the time ha
   mjx_shared:nocontact      contacts disabled (the share of collision + contact constraints)
   mjx_shared:broadphase=SAP_TILE|SAP_SEGMENTED   sweep-and-prune instead of all 14k geom pairs per world
   mjx_shared:tolerance=T    solver tolerance (the scene's is 1e-8; mujoco_warp raises anything below 1e-6 to 1e-6)
+  mjx_shared:solver=CG      conjugate gradient instead of Newton (EnvConfig.solver)
   collision    collision detection alone (broadphase + narrowphase), 25 times per step
-Records: one per part, with env_steps_per_s, ms per control step, and the mean solver iterations,
-contacts and constraint rows per world at the end.
+Records: one per part, with env_steps_per_s, ms per control step, the mean solver iterations, contacts
+and constraint rows per world at the end, and the warp CUDA-graph captures made during the timed calls
+(graph mode WARP recaptures whenever XLA passes other buffer addresses; compare with ffi_calls_timed).
+bench/warp_trace.py times the same substep straight through mujoco_warp, without JAX.
 """
 from __future__ import annotations
 
@@ -48,7 +51,7 @@ from mjx_tasks.env import EnvConfig, LiberoEnv  # noqa: E402
 
 PARTS = ("mjx_shared", "mjx_world", "collision", "controller", "env")
 # (A dense-Jacobian variant segfaults on warp's CPU backend, mujoco 3.17, so it is not offered.)
-VARIANTS = ("graph", "iterations", "nocontact", "broadphase", "tolerance")
+VARIANTS = ("graph", "iterations", "nocontact", "broadphase", "tolerance", "solver")
 
 
 def variant_model(env: LiberoEnv, variant: str) -> mjx.Model:
@@ -63,6 +66,8 @@ def variant_model(env: LiberoEnv, variant: str) -> mjx.Model:
         config = dataclasses.replace(config, solver_iterations=int(value))
     elif key == "broadphase":
         config = dataclasses.replace(config, broadphase=value)
+    elif key == "solver":
+        config = dataclasses.replace(config, solver=value)
     else:
         m = copy.copy(m)
         if key == "tolerance":
@@ -72,14 +77,45 @@ def variant_model(env: LiberoEnv, variant: str) -> mjx.Model:
     return env_lib.put_warp_model(m, config)
 
 
+class CaptureCounter:
+    """Counts CUDA-graph captures by warp while active. In graph mode WARP a jax_callable replays its graph
+    only for the buffer addresses it was captured with; when XLA hands it other buffers it captures again
+    (re-running the whole Python step function), so captures during timed calls mean the time includes
+    recapturing, not just the physics."""
+
+    def __init__(self):
+        self.count = 0
+
+    def __enter__(self):
+        import warp as wp
+
+        counter, self._orig = self, wp.ScopedCapture
+
+        class Counting(self._orig):
+            def __enter__(inner):
+                counter.count += 1
+                return super().__enter__()
+
+        wp.ScopedCapture = Counting
+        return self
+
+    def __exit__(self, *exc):
+        import warp as wp
+
+        wp.ScopedCapture = self._orig
+
+
 def _time(fn, arg, repeats: int):
-    """Mean seconds per call after one warm-up call, and the last output."""
+    """Mean seconds per call after one warm-up call, the last output, and the warp graph captures made
+    during the timed calls."""
     jax.block_until_ready(fn(arg))
-    t0 = time.perf_counter()
-    for _ in range(repeats):
-        out = fn(arg)
-    jax.block_until_ready(out)
-    return (time.perf_counter() - t0) / repeats, out
+    with CaptureCounter() as captures:
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            out = fn(arg)
+        jax.block_until_ready(out)
+        dt = (time.perf_counter() - t0) / repeats
+    return dt, out, captures.count
 
 
 def part_fn(part: str, benv: BatchedEnv, steps: int, actions: jax.Array):
@@ -159,9 +195,11 @@ def main(argv=None) -> None:
         actions = 0.3 * jax.random.uniform(jax.random.PRNGKey(1), (a.steps, n, 7), minval=-1.0, maxval=1.0)
         for name in a.parts.split(","):
             t0 = time.perf_counter()
-            dt, out = _time(part_fn(name, benv, a.steps, actions), state, a.repeats)
+            dt, out, captures = _time(part_fn(name, benv, a.steps, actions), state, a.repeats)
             rec = {**meta, "worlds": n, "part": name, "steps": a.steps, "ms_per_control_step": 1e3 * dt / a.steps,
-                   "env_steps_per_s": round(n * a.steps / dt, 1), "wall_s_incl_compile": time.perf_counter() - t0}
+                   "env_steps_per_s": round(n * a.steps / dt, 1), "wall_s_incl_compile": time.perf_counter() - t0,
+                   "warp_graph_captures_timed": captures,
+                   "ffi_calls_timed": a.repeats * a.steps * env.substeps if name != "controller" else 0}
             if not name.startswith("controller"):
                 rec.update(physics_stats(out, solved=not name.startswith("collision")))
             print(json.dumps(rec), flush=True)

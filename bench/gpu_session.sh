@@ -20,7 +20,7 @@ for part in "$@"; do
     env:*) python bench/env_throughput.py --worlds "${part#env:}" --out "$RESULTS/env_throughput.jsonl" ${ENV_FLAGS:-} ;;
     eval) python eval.py --grid libero --suites libero_spatial --policy zero --quiet --out "$RESULTS/eval_default.json" ;;
     profile:*) python bench/env_profile.py --worlds "${part#profile:}" --out "$RESULTS/env_profile.jsonl" --parts \
-                 "${PROFILE_PARTS:-mjx_shared,mjx_shared:broadphase=SAP_TILE,mjx_shared:broadphase=SAP_SEGMENTED,collision,controller,env}" ;;
+                 "${PROFILE_PARTS:-mjx_shared,mjx_shared:graph=WARP_STAGED,mjx_shared:graph=JAX,mjx_shared:graph=NONE,mjx_shared:solver=CG,env}" ;;
     # trace:N: per-function time of one mujoco_warp substep at N worlds, for each of TRACE_VARIANTS.
     trace:*) python bench/warp_trace.py --worlds "${part#trace:}" --out "$RESULTS/warp_trace.jsonl" --variants \
                "${TRACE_VARIANTS:-base,opt.broadphase=SAP_TILE,nconmax=128;njmax=384,opt.solver=CG,opt.cone=PYRAMIDAL,opt.disableflags=CONTACT}" ;;

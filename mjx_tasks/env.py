@@ -27,6 +27,7 @@ from mujoco import mjx
 from mjx_tasks import arm as arm_lib
 from mjx_tasks import controller as osc
 from mjx_tasks import paths, predicates, scene, scene_distractors
+from mjx_tasks.precision import full_f32
 from mjx_tasks.suites import SETTLE_ACTION, SETTLE_STEPS, get_suite, parse_tasks
 
 ACTION_DIM = 7
@@ -56,9 +57,14 @@ class EnvConfig:
     # broadphase: mujoco_warp BroadphaseType name. NXN (the default below 250k candidate pairs) tests all
     #   14k filtered geom pairs of a LIBERO scene per world; SAP_TILE / SAP_SEGMENTED sweep and prune and
     #   find the same contacts.
+    # solver: NEWTON (the scene's and LIBERO's) or CG. CG minimises the same convex problem to the same
+    #   tolerance with cheaper iterations: one mujoco_warp substep at 4096 worlds took 4.99 ms vs 6.14 ms
+    #   with Newton on an H100 (bench/results/warp_trace.jsonl); not the default until its trajectories are
+    #   checked against the reference.
     graph_mode: str | None = None
     solver_iterations: int | None = None
     broadphase: str | None = None
+    solver: str | None = None
 
 
 @jax.tree_util.register_dataclass
@@ -182,6 +188,7 @@ class LiberoEnv:
                               perturbation=perturbation)
         return self.settle(state)
 
+    @full_f32
     def reset_to(self, flat_state: jax.Array, task, init_index, world=0,
                  nullspace_target: jax.Array | None = None, perturbation: dict[str, Any] | None = None) -> State:
         """Load a flattened [time, qpos, qvel] MuJoCo state as LIBERO's `set_init_state` does (no settling)."""
@@ -212,6 +219,7 @@ class LiberoEnv:
                       perturbation=pert)
         return dataclasses.replace(state, obs=self.observe(state))
 
+    @full_f32
     def settle(self, state: State) -> State:
         """LIBERO evaluation's wait after loading an init state: `settle_steps` no-op steps, gripper open."""
         action = jnp.asarray(SETTLE_ACTION, jnp.float32)
@@ -255,6 +263,7 @@ class LiberoEnv:
         moved = arm_lib.site_frame(self.arm, q)[1].astype(jnp.float32)
         return jnp.where(jnp.all(q == jnp.asarray(self._q_nominal, jnp.float32)), nominal, moved)
 
+    @full_f32
     def physics_step(self, state: State, action: jax.Array) -> State:
         action = jnp.asarray(action)
         if action.shape != (ACTION_DIM,):
@@ -284,6 +293,7 @@ class LiberoEnv:
         return dataclasses.replace(state, data=data, osc=cstate, error=state.error | bad,
                                    osc_stale=jnp.zeros((), bool))
 
+    @full_f32
     def finish_step(self, state: State, pairs: jax.Array) -> State:
         d = state.data
         ok = predicates.atoms(self.goals, state.task, d.xpos, d.site_xpos, d.site_xmat, d.qpos, pairs)
@@ -296,6 +306,7 @@ class LiberoEnv:
         return dataclasses.replace(state, obs=self.observe(state), reward=success.astype(jnp.float32),
                                    done=done, success=success, t=t, metrics=metrics)
 
+    @full_f32
     def observe(self, state: State) -> dict[str, jax.Array]:
         """Proprio as LIBERO names it: eef pos (grip site), eef quat (hand body, xyzw), finger qpos.
         Frame poses come from the last physics forward, i.e. one substep before qpos, as robosuite's do."""
@@ -321,6 +332,11 @@ def put_warp_model(m: mujoco.MjModel, config: EnvConfig) -> mjx.Model:
             raise ValueError(f"solver_iterations must be >= 1, got {config.solver_iterations}")
         m = copy.copy(m)
         m.opt.iterations = config.solver_iterations
+    if config.solver is not None:
+        if config.solver not in ("NEWTON", "CG"):
+            raise ValueError(f"solver {config.solver!r} is not one of ['NEWTON', 'CG']")
+        m = copy.copy(m)
+        m.opt.solver = getattr(mujoco.mjtSolver, f"mjSOL_{config.solver}")
     mx = mjx.put_model(m, impl="warp", graph_mode=graph_mode)
     if config.broadphase is not None:
         from mujoco.mjx.third_party import mujoco_warp as mjw

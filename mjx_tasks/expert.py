@@ -23,6 +23,7 @@ import numpy as np
 from mjx_tasks import expert_geom_jax as G
 from mjx_tasks import expert_plan as P
 from mjx_tasks import expert_primitives as prim
+from mjx_tasks.precision import full_f32
 
 PRIVILEGED_KEYS = ("xpos", "xmat", "site_xpos", "site_xmat", "geom_xpos", "geom_xmat", "qpos", "atoms", "task")
 NUM_PHASES = (1, len(prim.PICK_PHASES), len(prim.PULL_PHASES), len(prim.PUSH_PHASES), len(prim.TWIST_PHASES),
@@ -123,9 +124,11 @@ def expert_policy(env, name: str = "expert"):
     plan = P.build_plan(env.mj_model, env.robot, env.specs, env.init_states[:, 0])
     tb = prim.tables(plan)
 
+    @full_f32
     def init(obs):
         return initial_state(obs["eef_pos"].shape[0])
 
+    @full_f32
     def fn(params, obs, pstate, key):
         actions, pstate = policy_step(tb, pstate, obs["privileged"])
         return actions[:, None, :], pstate

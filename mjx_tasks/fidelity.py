@@ -200,6 +200,10 @@ def replay_recordings(files: Sequence[str | Path], out: str | Path, *, cpu: bool
             for ep in episodes:
                 if only is not None and not only(ep):
                     continue
+                if "error_step" in ep.meta:
+                    log(f"{ep.suite} task {ep.task} init {ep.init_index}: skipped, MJX's policy sent a non-finite "
+                        f"action at step {ep.meta['error_step']} (the recording stops before it)")
+                    continue
                 ours = ours_for(ep.suite, ep.task, ep.scene)
                 if reference and (ref is None or (ref.suite, ref.task) != (ep.suite, ep.task)):
                     if ref is not None:

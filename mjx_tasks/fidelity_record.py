@@ -91,7 +91,8 @@ def make_readout(env) -> Callable[[Any], dict[str, jax.Array]]:
         atoms = jax.vmap(lambda t, xp, sp, sm, q, p: predicates.atoms(goals, t, xp, sp, sm, q, p))(
             state.task, d.xpos, d.site_xpos, d.site_xmat, d.qpos, pairs)
         return {"eef": d.site_xpos[:, site], "objects": d.xpos[:, obj_ids], "atoms": atoms,
-                "contacts": jax.vmap(lambda t, p: contact_terms(goals, t, p))(state.task, pairs)}
+                "contacts": jax.vmap(lambda t, p: contact_terms(goals, t, p))(state.task, pairs),
+                "error": state.error, "nan_qpos": state.metrics["nan_qpos"]}
 
     return read
 
@@ -204,10 +205,20 @@ def record_scene(suite: str, jobs: Sequence[tuple[int, int]], *, steps: int | No
     if np.asarray(state.metrics["overflow"]).any():
         bad_w = np.flatnonzero(np.asarray(state.metrics["overflow"]))
         raise RuntimeError(f"MJX-warp buffer overflow in world(s) {bad_w.tolist()}: raise EnvConfig.contacts_per_world")
-    if np.asarray(state.error).any():
-        raise ValueError(f"policy {source!r} sent non-finite actions to world(s) "
-                         f"{np.flatnonzero(np.asarray(state.error)).tolist()}")
     cat = {k: np.concatenate([np.asarray(r[k]) for r in rows]) for k in rows[0]}   # [1 + steps, N, ...]
+    # A world sent a non-finite action at step r (row r): its episode keeps steps 1 .. r-1, flagged, and the
+    # batch's other episodes are kept (replay skips flagged ones: their outcome is cut off).
+    error_step = {}
+    for w in np.flatnonzero(cat["error"].any(axis=0)):
+        r = int(np.argmax(cat["error"][:, w]))
+        if r <= ends[w]:
+            error_step[w] = r
+            ends[w] = r - 1
+            nan_rows = np.flatnonzero(cat["nan_qpos"][:, w])
+            task, init = jobs[w]
+            log(f"[fidelity record] WARNING {suite} task {task} init {init}: policy {source!r} sent a non-finite "
+                f"action at step {r} (qpos non-finite from step {int(nan_rows[0]) if len(nan_rows) else 'never'}); "
+                f"episode kept up to step {r - 1} and flagged")
     wall = time.perf_counter() - t0
     names = free_bodies(env.mj_model)
     device = jax.devices()[0].device_kind
@@ -221,7 +232,7 @@ def record_scene(suite: str, jobs: Sequence[tuple[int, int]], *, steps: int | No
             eef=np.asarray(cat["eef"][:end + 1, w], np.float64), objects=np.asarray(cat["objects"][:end + 1, w], np.float64),
             atoms=np.asarray(cat["atoms"][:end + 1, w], bool), contacts=np.asarray(cat["contacts"][:end + 1, w], bool),
             first_success_step=int(first[w]) if 0 <= first[w] <= end else None,
-            meta={"device": device, "batch_worlds": n, "batch_wall_s": round(wall, 2),
+            meta={**({"error_step": error_step[w]} if w in error_step else {}), "device": device, "batch_worlds": n, "batch_wall_s": round(wall, 2),
                   "batch_first_block_s": round(t_first or 0.0, 2), "steps_cap": cap, "after_success": after_success,
                   "date": datetime.date.today().isoformat()}))
     log(f"[fidelity record] {suite} scene {env.scene_id}: {n} episode(s), {done_steps} steps in {wall:.1f} s "

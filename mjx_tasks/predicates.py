@@ -23,6 +23,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from mjx_tasks.precision import full_f32
+
 PAD, ON_OBJECT, ON_SITE, IN_SITE, JOINTS = 0, 1, 2, 3, 4
 KINDS = {"on_object": ON_OBJECT, "on_site": ON_SITE, "in_site": IN_SITE, "joints": JOINTS}
 OPS = {"lt": 0, "le": 1, "gt": 2, "ge": 3}
@@ -142,6 +144,7 @@ def _compare(q, op, thr):
     return jnp.select([op == 0, op == 1, op == 2], [q < thr, q <= thr, q > thr], q >= thr)
 
 
+@full_f32
 def atoms(table: GoalTable, task: jax.Array, xpos: jax.Array, site_xpos: jax.Array, site_xmat: jax.Array,
           qpos: jax.Array, pairs: jax.Array) -> jax.Array:
     """[A] bool, one per goal atom of `task` (padding atoms are True)."""

@@ -94,6 +94,8 @@ def test_bad_input_gives_clear_errors(spatial_benv, spatial_env, spatial_reset):
         LiberoEnv(EnvConfig(suite="libero_spatial", broadphase="SAP"))
     with pytest.raises(ValueError, match="solver_iterations"):
         LiberoEnv(EnvConfig(suite="libero_spatial", solver_iterations=0))
+    with pytest.raises(ValueError, match="solver 'PGS'"):
+        LiberoEnv(EnvConfig(suite="libero_spatial", solver="PGS"))
     with pytest.raises(ValueError, match=r"shape \(2, 7\)"):
         spatial_benv.step(spatial_reset, jnp.zeros((2, 6)), render=False)
     with pytest.raises(ValueError, match=r"shape \(7,\)"):
@@ -114,10 +116,12 @@ def test_speed_settings_reach_the_mjx_model_only():
     from mujoco.mjx.warp import types as mjxw_types
 
     env = LiberoEnv(EnvConfig(suite="libero_spatial", tasks=(0,), graph_mode="NONE", solver_iterations=7,
-                              broadphase="SAP_TILE"), num_worlds=1)
+                              broadphase="SAP_TILE", solver="CG"), num_worlds=1)
     assert env.mx.opt.iterations == 7 and env.mx.opt._impl.graph_mode == mjxw_types.GraphMode.NONE
     assert env.mx.opt._impl.broadphase == 1  # mujoco_warp BroadphaseType.SAP_TILE
-    assert env.mj_model.opt.iterations == 100  # the CPU model (reference comparisons) keeps LIBERO's
+    assert env.mx.opt.solver == mujoco.mjtSolver.mjSOL_CG
+    # the CPU model (reference comparisons) keeps LIBERO's settings
+    assert env.mj_model.opt.iterations == 100 and env.mj_model.opt.solver == mujoco.mjtSolver.mjSOL_NEWTON
 
 
 def test_sweep_and_prune_finds_the_same_contacts(spatial_env, spatial_reset):
@@ -137,3 +141,27 @@ def test_sweep_and_prune_finds_the_same_contacts(spatial_env, spatial_reset):
 
 def _world(state, i):
     return jax.tree.map(lambda x: x[i] if hasattr(x, "shape") and x.shape[:1] == (2,) else x, state)
+
+
+def test_simulator_math_uses_full_float32_matmuls(spatial_env, spatial_reset):
+    """JAX lets GPUs run float32 dots in TF32 by default; the env's reset, step and the expert must not
+    (mjx_tasks/precision.py): every dot_general they lower to asks for HIGHEST precision."""
+    import re
+
+    from mjx_tasks import expert, rollout
+    from mjx_tasks.batched import BatchedEnv
+
+    benv = BatchedEnv(spatial_env, render=None)
+    policy = expert.expert_policy(spatial_env)
+    obs = rollout.policy_obs(benv, policy, spatial_reset)[1]
+    lowered = {
+        "reset": jax.jit(lambda k: benv.reset(k, jnp.array([0, 1]), jnp.array([0, 0]), render=False)).lower(
+            jax.random.PRNGKey(0)),
+        "step": jax.jit(lambda s: benv.step(s, jnp.zeros((2, 7)), render=False)).lower(spatial_reset),
+        "expert": jax.jit(lambda o: policy.fn(None, o, policy.init(o), jax.random.PRNGKey(0))).lower(obs),
+    }
+    for name, low in lowered.items():
+        dots = re.findall(r"stablehlo\.dot_general[^\n]*", low.as_text())
+        assert dots, name
+        loose = [d for d in dots if "precision = [HIGHEST, HIGHEST]" not in d]
+        assert not loose, f"{name}: {len(loose)} of {len(dots)} dots at default precision, e.g. {loose[0][:160]}"

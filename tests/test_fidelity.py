@@ -356,3 +356,30 @@ def test_recording_errors(recording, tmp_path, spatial_env):
     wrong = fidelity_record.Episode(**{**eps[0].__dict__, "object_names": eps[0].object_names[::-1]})
     with pytest.raises(ValueError, match="free bodies"):
         fidelity.recorded_trace(wrong, ours)
+
+
+def test_non_finite_action_flags_that_episode_and_keeps_the_others(spatial_env, tmp_path, monkeypatch, capsys):
+    """World 0 gets NaN actions from its second query on (step 3 with chunk 2): its episode keeps steps 1-2
+    and is flagged (replay skips it); world 1's full episode is kept as usual."""
+    import jax.numpy as jnp
+    from mjx_tasks import rollout
+
+    def fn(params, obs, count, key):
+        n = obs["eef_pos"].shape[0]
+        bad = (count >= 1) & (jnp.arange(n) == 0)
+        return jnp.where(bad[:, None, None], jnp.nan, jnp.zeros((n, 2, 7))), count + 1
+
+    nan_later = rollout.PolicySpec(fn, chunk=2, name="nan_later", init=lambda obs: jnp.zeros((), jnp.int32))
+    monkeypatch.setattr(fidelity_record, "make_policy", lambda name, env: nan_later)
+    eps = fidelity_record.record_scene(SUITE, REC_JOBS, steps=4, env=spatial_env, source="zero")
+    assert "non-finite action at step 3" in capsys.readouterr().out
+    assert eps[0].meta["error_step"] == 3 and eps[0].steps == 2 and np.isfinite(eps[0].actions).all()
+    assert "error_step" not in eps[1].meta and eps[1].steps == 4
+    path = tmp_path / "flagged.npz"
+    fidelity_record.save(path, eps, {"suite": SUITE, "command": "pytest", "git_commit": "test"})
+    loaded, _ = fidelity_record.load(path)
+    assert loaded[0].meta["error_step"] == 3
+    logs = []
+    recs = fidelity.replay_recordings([path], tmp_path / "r.jsonl", cpu=False, reference=False, log=logs.append,
+                                      only=lambda ep: ep.task == 0)
+    assert recs == [] and any("skipped" in line for line in logs)
