@@ -33,6 +33,10 @@ for part in "$@"; do
               --quiet --runs-dir /tmp/runs --name "plus-expert-${part#plus:}${TASKS:+-$TASKS}" --bench-record "$RESULTS/eval_grid.jsonl" \
               --time-budget 420
             cp -r "/tmp/runs/plus-expert-${part#plus:}${TASKS:+-$TASKS}" "$RESULTS/" ;;
+    # fidelity:SUITE: the expert recorded in MJX (TASKS, default 0-9; INIT, default 2) for a CPU replay here
+    # (python eval.py fidelity replay $RESULTS/fid_SUITE.npz on the machine with LIBERO installed).
+    fidelity:*) python eval.py fidelity record --suite "${part#fidelity:}" --tasks "${TASKS:-0-9}" --init "${INIT:-2}" \
+                  --out "$RESULTS/fid_${part#fidelity:}.npz" ;;
     latency:effvla) python eval.py latency --substrate effvla --scale l/l/l --dtype bf16 --prefix \
                       --out "$RESULTS/latency.jsonl" ;;
     latency:torch) python bench/latency_torch.py --out "$RESULTS/latency.jsonl" ;;

@@ -18,6 +18,7 @@ import numpy as np
 
 from mjx_tasks import predicates
 from mjx_tasks.env import ACTION_DIM, LiberoEnv, State
+from mjx_tasks.precision import full_f32
 from mjx_tasks.render import Renderer
 
 CAMERAS = {"agentview": "agentview", "wrist": "robot0_eye_in_hand"}
@@ -46,6 +47,7 @@ class BatchedEnv:
             self.renderer = Renderer(env.mj_model, env.num_worlds, tuple(CAMERAS[c] for c in render.cameras),
                                      render.resolution, shadows=render.shadows)
 
+    @full_f32
     def reset(self, rng: jax.Array, tasks: jax.Array, init_index: jax.Array, render: bool = True,
               perturbation: dict | None = None) -> State:
         """`perturbation`: a pytree of per-world values (leading axis = worlds), or None."""
@@ -55,6 +57,7 @@ class BatchedEnv:
         state = jax.vmap(self.env.reset)(keys, tasks, init_index, jnp.arange(n), perturbation or {})
         return self.with_images(state) if render else state
 
+    @full_f32
     def step(self, state: State, action: jax.Array, render: bool = True) -> State:
         action = jnp.asarray(action)
         if action.shape != (self.num_worlds, ACTION_DIM):
@@ -81,6 +84,7 @@ class BatchedEnv:
     def render_config_cameras(self) -> tuple[str, ...]:
         return self.render_config.cameras if self.render_config is not None else ()
 
+    @full_f32
     def with_images(self, state: State) -> State:
         if self.renderer is None:
             raise ValueError("this BatchedEnv was built without a renderer (render=None)")
