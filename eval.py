@@ -218,6 +218,9 @@ def _label(text: str) -> str:
 def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
     """`runtimes`: cache of scene envs / compiled programs reused across calls in one process (tests)."""
     argv = sys.argv[1:] if argv is None else argv
+    from mjx_tasks.paths import enable_jax_cache
+
+    enable_jax_cache()
     if argv and argv[0] == "latency":
         from effvla_jax import latency
 

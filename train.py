@@ -512,6 +512,9 @@ def record_success(argv: list[str]) -> dict:
 
 def main(argv: list[str] | None = None) -> Any:
     argv = sys.argv[1:] if argv is None else argv
+    from mjx_tasks.paths import enable_jax_cache
+
+    enable_jax_cache()
     if argv and argv[0] == "demos":
         from mjx_tasks import demos
         return demos.main(argv[1:])

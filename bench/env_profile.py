@@ -3,7 +3,9 @@
     python bench/env_profile.py --worlds 4096 --out bench/results/env_profile.jsonl
 
 Each part runs `steps` control steps (25 substeps each) over N worlds inside one jitted scan:
-  mjx_shared   bare mjx.step with one shared model and constant ctrl (the naive pipeline)
+  mjx_shared   bare mjx.step with one shared model and constant ctrl (the naive pipeline; with several
+               tasks the worlds of other tasks keep the shared model's fixture poses, which their objects
+               may overlap: use --tasks 0 to compare with bench/warp_trace.py, whose state is task 0's)
   mjx_world    the same, through each world's own model (per-world fixture body_pos / body_quat)
   controller   the JAX OSC controller + RNE bias + gripper, 25 times per step, no physics
   env          BatchedEnv.step without rendering (all of the above + goals + bookkeeping)
@@ -48,6 +50,7 @@ from mjx_tasks import controller as osc  # noqa: E402
 from mjx_tasks import env as env_lib  # noqa: E402
 from mjx_tasks.batched import BatchedEnv  # noqa: E402
 from mjx_tasks.env import EnvConfig, LiberoEnv  # noqa: E402
+from mjx_tasks.suites import get_suite, parse_tasks  # noqa: E402
 
 PARTS = ("mjx_shared", "mjx_world", "collision", "controller", "env")
 # (A dense-Jacobian variant segfaults on warp's CPU backend, mujoco 3.17, so it is not offered.)
@@ -182,13 +185,15 @@ def main(argv=None) -> None:
     p.add_argument("--steps", type=int, default=8)
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--suite", default="libero_spatial")
+    p.add_argument("--tasks", default=None, help="task indices (default: all; worlds cycle through them)")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
     commit = paths.git_commit()
     meta = {"device": jax.devices()[0].device_kind, "date": datetime.date.today().isoformat(), "git_commit": commit,
             "command": "python bench/env_profile.py " + " ".join(sys.argv[1:] if argv is None else argv)}
     for n in [int(x) for x in a.worlds.split(",")]:
-        env = LiberoEnv(EnvConfig(suite=a.suite), num_worlds=n)
+        tasks_cfg = None if a.tasks is None else tuple(parse_tasks(a.tasks, get_suite(a.suite)))
+        env = LiberoEnv(EnvConfig(suite=a.suite, tasks=tasks_cfg), num_worlds=n)
         benv = BatchedEnv(env, render=None)
         tasks = jnp.arange(n) % len(env.task_ids)
         state = jax.jit(lambda k: benv.reset(k, tasks, jnp.zeros(n, jnp.int32), render=False))(jax.random.PRNGKey(0))

@@ -19,7 +19,7 @@ for part in "$@"; do
             nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader ;;
     env:*) python bench/env_throughput.py --worlds "${part#env:}" --out "$RESULTS/env_throughput.jsonl" ${ENV_FLAGS:-} ;;
     eval) python eval.py --grid libero --suites libero_spatial --policy zero --quiet --out "$RESULTS/eval_default.json" ;;
-    profile:*) python bench/env_profile.py --worlds "${part#profile:}" --out "$RESULTS/env_profile.jsonl" --parts \
+    profile:*) python bench/env_profile.py --worlds "${part#profile:}" --out "$RESULTS/env_profile.jsonl" ${PROFILE_FLAGS:-} --parts \
                  "${PROFILE_PARTS:-mjx_shared,mjx_shared:graph=WARP_STAGED,mjx_shared:graph=JAX,mjx_shared:graph=NONE,mjx_shared:solver=CG,env}" ;;
     # trace:N: per-function time of one mujoco_warp substep at N worlds, for each of TRACE_VARIANTS.
     trace:*) python bench/warp_trace.py --worlds "${part#trace:}" --out "$RESULTS/warp_trace.jsonl" --variants \

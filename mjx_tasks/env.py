@@ -159,6 +159,11 @@ class LiberoEnv:
         self._template = mjx.put_data(m, d, impl="warp", naconmax=config.contacts_per_world * num_worlds,
                                       naccdmax=config.contacts_per_world * num_worlds,
                                       njmax=config.constraints_per_world)
+        # mjx.put_data leaves contact__geomcollisionid uninitialised (np.empty): the template is baked into
+        # every jitted program as a constant, so garbage there made each process compile a different program
+        # (no persistent-cache hits) for a field collision overwrites anyway.
+        self._template = self._template.tree_replace(
+            {"_impl.contact__geomcollisionid": jnp.zeros_like(self._template._impl.contact__geomcollisionid)})
         self.substeps = int(round(1.0 / self.robot["control_freq"] / m.opt.timestep))
         # The OSC orientation goal robosuite holds after env.reset(): the eef frame at the nominal pose.
         # robosuite's reset-time cache holds the fingers at qpos0 (checked against the reference).

@@ -33,6 +33,23 @@ def bundle_dir() -> Path:
     return libero_root() / "bundles"
 
 
+def enable_jax_cache() -> Path | None:
+    """Turn on JAX's persistent compilation cache under `cache_root()/jax` (or `$EFFVLA_JAX_CACHE`; "off"
+    disables it) and return the directory. A scene's rollout program takes 25-40 s to compile; cached, a
+    second run of the same grid, or another process on the same machine, skips most of that. Programs
+    under 1 s of compile time are not stored."""
+    import jax
+
+    where = os.environ.get("EFFVLA_JAX_CACHE", "")
+    if where.lower() in ("off", "0", "none"):
+        return None
+    path = Path(where) if where else cache_root() / "jax"
+    path.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    return path
+
+
 def git_commit() -> str:
     """Short commit of the checkout, for benchmark records ("unknown" outside a git checkout)."""
     import subprocess

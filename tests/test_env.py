@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import jax
 import jax.numpy as jnp
@@ -165,3 +166,32 @@ def test_simulator_math_uses_full_float32_matmuls(spatial_env, spatial_reset):
         assert dots, name
         loose = [d for d in dots if "precision = [HIGHEST, HIGHEST]" not in d]
         assert not loose, f"{name}: {len(loose)} of {len(dots)} dots at default precision, e.g. {loose[0][:160]}"
+
+
+_LOWER_RESET = """
+import hashlib, jax, jax.numpy as jnp
+from mjx_tasks.batched import BatchedEnv
+from mjx_tasks.env import EnvConfig, LiberoEnv
+env = LiberoEnv(EnvConfig(suite="libero_spatial", tasks=(0,)), num_worlds=1)
+benv = BatchedEnv(env, render=None)
+low = jax.jit(lambda k: benv.reset(k, jnp.zeros(1, jnp.int32), jnp.zeros(1, jnp.int32), render=False))
+print("HASH", hashlib.sha256(low.lower(jax.random.PRNGKey(0)).as_text().encode()).hexdigest())
+"""
+
+
+def test_programs_are_the_same_in_every_process():
+    """The env's constants (its MJX Data template is baked into every program) carry no uninitialised
+    memory, so two processes lower the same program text: JAX's persistent compilation cache
+    (paths.enable_jax_cache) can then reuse a compiled rollout across runs."""
+    import subprocess
+    import sys
+
+    from mjx_tasks import paths
+
+    def run():
+        out = subprocess.run([sys.executable, "-c", _LOWER_RESET], capture_output=True, text=True, check=True,
+                             cwd=paths.REPO_ROOT, env={**os.environ, "PYTHONPATH": str(paths.REPO_ROOT)})
+        return [line for line in out.stdout.splitlines() if line.startswith("HASH")]
+
+    first, second = run(), run()
+    assert len(first) == 1 and first == second
