@@ -28,7 +28,6 @@ import dataclasses
 import gc
 import json
 import math
-import os
 import shutil
 import sys
 import time

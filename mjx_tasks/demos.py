@@ -28,6 +28,7 @@ counts are reported. Images are rendered at the step they belong to, before that
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import os
@@ -37,7 +38,6 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
 
 import jax
 import jax.numpy as jnp
@@ -341,7 +341,7 @@ def generate(suite: str, tasks: list[int], episodes: int, writer: ShardWriter, *
         blocks = math.ceil(horizon / K)
         # Rendered at reset too, so the state entering the block function always carries images (one
         # compilation of it, not two).
-        reset = jax.jit(lambda k, t, i: benv.reset(k, t, i, render=True))
+        reset = jax.jit(functools.partial(benv.reset, render=True))
         init = jax.jit(lambda s: spec.init(dict(s.obs)))
         run = make_block_fn(benv, spec, K)
         tids = [writer.task_index(suite, t, env.instructions[p]) for p, t in enumerate(group)]

@@ -97,7 +97,7 @@ def compile_goal(env) -> list[dict[str, Any]]:
         pred, args = atom[0].lower(), atom[1:]
         st = [states[a] for a in args]
         if pred == "on":
-            support, item = st[1], st[0]
+            support = st[1]
             if support.object_state_type == "site":
                 site = e.object_sites_dict[args[1]]
                 parent = e.get_object(support.parent_name)
@@ -112,7 +112,7 @@ def compile_goal(env) -> list[dict[str, Any]]:
                     "support_geoms": geoms_of(args[1]), "item_geoms": geoms_of(args[0]), "xy_tol": 0.03,
                 })
         elif pred == "in":
-            container, item = st[1], st[0]
+            container = st[1]
             if container.object_state_type != "site":
                 raise NotImplementedError(f"In({args[0]}, {args[1]}): containment in an object body is not "
                                           "used by the evaluation suites and not compiled")

@@ -25,7 +25,6 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 @pytest.mark.parametrize("substrate", policy.SUBSTRATES)
 def test_few_steps_reduce_the_loss(substrate):
     cfg = scales.make_config(substrate, "tiny")
-    rng = np.random.default_rng(0)
     B = 4
     batch = {k: np.asarray(v) for k, v in policy.fake_obs(cfg, B).items()}
     # Smooth chunks (what demos look like), so FAST's BPE has structure to fit.
