@@ -45,6 +45,7 @@ INSERT_PHASES = ("approach", "descend", "close", "lift", "carry", "lower", "inse
 OPEN, CLOSE = -1.0, 1.0
 HOVER = 0.05           # approach height above a grasp (m), and at least CLEAR above the object's top
 CLEAR = 0.03
+SWING_MARGIN = 0.03  # extra carry clearance for an object held off its centre (_carry_height)
 HAND_CLEARANCE = 0.06  # half side of the square around the eef path that the palm must clear when carrying
 CLOSE_STEPS, RELEASE_STEPS = 9, 6
 PROBE_COST = 0.1       # per gripper probe point inside another box: a colliding grasp loses to any free one
@@ -292,6 +293,14 @@ def _carry_height(tb: Tables, r: dict, ob: Obs, gr: _Grasp, goal_xy: jax.Array) 
     s = jnp.linspace(0.0, 1.0, 12)[:, None]
     path = xi[:2] * (1 - s) + goal_xy * s
     above_bottom = ob.eef[2] - (xi[2] + r["bottom"])
+    # An object pinched off its centre (a bowl by its rim) swings about the fingers once lifted, its far
+    # bottom edge as low as its distance from the grasp allows (libero_goal task 3: a rim-held bowl hung
+    # 3.5 cm below the plan and dragged the open drawer shut on the way to it). Up to SWING_MARGIN more
+    # clearance: the full bound (6 cm for a bowl) made the spatial tasks' carries worse.
+    lever = jnp.linalg.norm(offset[:2])
+    hang = jnp.sqrt((lever + r["radius"]) ** 2 + above_bottom ** 2)
+    above_bottom = jnp.where(lever > 0.5 * r["radius"],
+                             jnp.clip(hang, above_bottom, above_bottom + SWING_MARGIN), above_bottom)
     surf = jax.vmap(lambda p: _surface(tb, ob, ignore, p, r["radius"] + 0.02))(path).max()
     surf_hand = jax.vmap(lambda p: _surface(tb, ob, ignore, p - offset[:2], HAND_CLEARANCE))(path).max()
     return jnp.maximum(jnp.maximum(surf + 0.04 + above_bottom, surf_hand + 0.02 - g.palm), ob.eef[2] + 0.04)

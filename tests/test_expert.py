@@ -164,6 +164,28 @@ def test_place_in_the_bottom_drawer_keeps_clear_of_the_drawer_above():
     np.testing.assert_allclose(np.asarray(prim._under_roof(r5, ob5, t5, r5["excl"])), np.asarray(t5), atol=1e-7)
 
 
+def test_carry_height_allows_for_a_rim_held_object_swinging():
+    """A bowl pinched at its rim swings about the fingers once lifted, so the carry clears the path by the
+    bowl's farthest point from the grasp (up to SWING_MARGIN more); a grasp over its centre keeps the plain
+    clearance."""
+    ex = cpu_expert("libero_goal", 3)   # open the top drawer and put the bowl inside
+    ob, r = prim.observe(ex.tables, settled_obs(ex)), prim.row(ex.tables, 0, 1)
+    xi = ob.xpos[r["body"]]
+    goal_xy = xi[:2] + jnp.array([0.1, -0.2])
+
+    def height(eef):
+        o = ob._replace(eef=jnp.asarray(eef, jnp.float32))
+        gr = prim._Grasp(xi, 0, o.eef, jnp.eye(3), o.eef, jnp.eye(3), xi - o.eef, 0.0, 0.0)
+        return float(prim._carry_height(ex.tables, r, o, gr, goal_xy)), float(o.eef[2] - (xi[2] + r["bottom"]))
+
+    centred, above = height(xi + jnp.array([0.0, 0.0, 0.04]))
+    rim, _ = height(xi + jnp.array([0.0, 0.045, 0.04]))
+    lever, radius = 0.045, float(r["radius"])
+    assert lever > 0.5 * radius
+    assert rim - centred == pytest.approx(min(np.hypot(lever + radius, above) - above, prim.SWING_MARGIN), abs=2e-3)
+    assert rim - centred > 0.02
+
+
 def test_insert_into_the_microwave_enters_through_its_open_front():
     """libero_10 task 9: the microwave's cavity has a roof that a top-down hand cannot pass under, so the mug
     goes in by INSERT: held by the grasp whose hand trails it (its handle faces the robot), carried to an
