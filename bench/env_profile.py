@@ -209,9 +209,7 @@ def main(argv=None) -> None:
                 rec.update(physics_stats(out, solved=not name.startswith("collision")))
             print(json.dumps(rec), flush=True)
             if a.out:
-                Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-                with open(a.out, "a") as f:
-                    f.write(json.dumps(rec) + "\n")
+                paths.append_jsonl(a.out, rec)
 
 
 if __name__ == "__main__":

@@ -132,9 +132,7 @@ def main(argv=None) -> None:
         for k, v in top:
             print(f"   {v:9.3f} ms  {k}", flush=True)
         if a.out:
-            Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-            with open(a.out, "a") as f:
-                f.write(json.dumps(rec) + "\n")
+            paths.append_jsonl(a.out, rec)
 
 
 if __name__ == "__main__":

@@ -95,12 +95,6 @@ class CpuExpert:
         return out
 
 
-def _append(path: Path, rec: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("a") as f:
-        f.write(json.dumps(rec) + "\n")
-
-
 def _provenance(argv: list[str] | None) -> dict:
     commit = paths.git_commit()
     args = sys.argv[1:] if argv is None else argv
@@ -134,7 +128,7 @@ def main(argv: list[str] | None = None) -> None:
         n = sum(r["success"] for r in recs)
         table[task] = n
         if a.record:
-            _append(Path(a.record), {**_provenance(argv), "suite": a.suite, "task": task, "episodes": len(recs),
+            paths.append_jsonl(Path(a.record), {**_provenance(argv), "suite": a.suite, "task": task, "episodes": len(recs),
                                      "first_init": a.first, "success_rate": n / len(recs),
                                      "failures": [r["init_index"] for r in recs if not r["success"]]})
         print(f"{a.suite} task {task}: {n}/{len(recs)} ({time.perf_counter() - t0:.0f} s) "

@@ -50,6 +50,16 @@ def enable_jax_cache() -> Path | None:
     return path
 
 
+def append_jsonl(path: str | Path, record: dict) -> None:
+    """Append `record` as one JSON line to `path` (parent folders created): how bench records are kept."""
+    import json
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
 def git_commit() -> str:
     """Short commit of the checkout, for benchmark records ("unknown" outside a git checkout)."""
     import subprocess
