@@ -62,6 +62,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                         "or 'all'")
     g.add_argument("--levels", default="1-5", help="perturbation levels, e.g. '1-5' or '1,3,5'")
     g.add_argument("--modes", default="", help="axis variants, e.g. 'init=reference,layout=shift'")
+    g.add_argument("--init-mode", default=None, choices=["true", "reference"],
+                   help="robot-init axis: 'true' start pose (default) or 'reference' (LIBERO-Plus's eval loop: "
+                        "stored arm qpos, only the OSC nullspace target perturbed); same as --modes init=MODE")
     g.add_argument("--episodes-per-cell", type=int, default=None,
                    help="episodes per (suite, axis, level) cell, spread over the tasks (default 70; unperturbed: "
                         "50 per task)")
@@ -149,6 +152,10 @@ def resolve_grid(a: argparse.Namespace, gpu: bool) -> dict:
         if not sep:
             raise ValueError(f"bad --modes entry {part!r}: use AXIS=MODE, e.g. init=reference")
         modes[k] = v
+    if a.init_mode is not None:
+        if modes.get("init", a.init_mode) != a.init_mode:
+            raise ValueError(f"--init-mode {a.init_mode} contradicts --modes init={modes['init']}")
+        modes["init"] = a.init_mode
     if modes:
         pcells.env_requirements([x for x in axes if x != grid.NONE_AXIS], modes)   # validates names and modes
     max_steps = a.max_steps if a.max_steps is not None else (16 if smoke else None)

@@ -93,5 +93,5 @@ resolve = _DEFAULT.resolve
 
 
 def axis(mode: str = "true") -> RobotInit:
-    """The axis in `mode` ("true" or "reference"; `--init-mode` in eval.py)."""
+    """The axis in `mode` ("true" or "reference"; eval.py's `--init-mode` / `--modes init=MODE`)."""
     return RobotInit(mode)

@@ -146,7 +146,17 @@ def test_obs_format_parsing_and_orientation():
     (["--policy", "effvla:huge"], "scale"),
     (["--modes", "init"], "bad --modes entry"),
     (["--modes", "layout=sideways", "--axes", "layout"], "sideways"),
+    (["--axes", "init", "--init-mode", "reference", "--modes", "init=true"], "contradicts"),
 ])
 def test_bad_arguments_give_clear_messages(args, message, tmp_path):
     with pytest.raises(SystemExit, match=message):
         eval_cli.main(args + ["--runs-dir", str(tmp_path)])
+
+
+def test_init_mode_flag_selects_the_reference_init_axis():
+    """`--init-mode reference` (the issue's spelling) is `--modes init=reference`."""
+    a = eval_cli.parse_args(["--axes", "init", "--init-mode", "reference"])
+    assert eval_cli.resolve_grid(a, gpu=False)["modes"] == {"init": "reference"}
+    b = eval_cli.parse_args(["--axes", "init", "--modes", "init=reference"])
+    assert eval_cli.resolve_grid(b, gpu=False)["modes"] == {"init": "reference"}
+    assert eval_cli.resolve_grid(eval_cli.parse_args(["--axes", "init"]), gpu=False)["modes"] == {}
