@@ -7,7 +7,7 @@ A suite whose scenes do not fit one device call (libero_object: one scene per ta
 `eval.py --tasks A-B --episodes-per-cell 7*(B-A+1)` calls; perturbations are keyed by (seed, task,
 episode index), so the pooled cells are the cells a single run over all tasks gives. Each output line is
 one (suite, axis, level) cell with the pooled episodes and success rate; a task present in two runs of
-one cell is an error (it would count twice). Prints the per-axis and per-level table.
+one cell is an error (it would count twice). Prints eval.py's two tables (mjx_tasks.tables) of the pool.
 """
 from __future__ import annotations
 
@@ -15,6 +15,10 @@ import argparse
 import json
 import sys
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from mjx_tasks import tables  # noqa: E402
 
 
 def load_cells(run_dirs: list[Path]) -> list[dict]:
@@ -54,21 +58,6 @@ def pool(cells: list[dict]) -> dict[str, dict]:
     return out
 
 
-def table(pooled: dict[str, dict]) -> str:
-    rows = {}
-    for p in pooled.values():
-        rows.setdefault((p["suite"], p["axis"]), {})[p["level"]] = p
-    levels = sorted({p["level"] for p in pooled.values()})
-    lines = ["| suite | axis | " + " | ".join(f"L{lv}" for lv in levels) + " | all |",
-             "|---" * (len(levels) + 3) + "|"]
-    for (suite, axis), by_level in sorted(rows.items()):
-        s = sum(p["successes"] for p in by_level.values())
-        n = sum(p["episodes"] for p in by_level.values())
-        cells = [f"{100 * by_level[lv]['success_rate']:.1f}" if lv in by_level else "-" for lv in levels]
-        lines.append(f"| {suite} | {axis} | " + " | ".join(cells) + f" | {100 * s / max(n, 1):.1f} ({n}) |")
-    return "\n".join(lines)
-
-
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("runs", nargs="+", type=Path)
@@ -76,7 +65,9 @@ def main(argv=None) -> None:
     p.add_argument("--git-commit", default=None, help="the commit that ran (the device copy's .git may be stale)")
     a = p.parse_args(argv)
     pooled = pool(load_cells(a.runs))
-    print(table(pooled))
+    records = list(pooled.values())
+    print(tables.markdown(tables.per_suite(records)))
+    print(tables.markdown(tables.per_axis(records)))
     if a.out:
         with open(a.out, "a") as f:
             for p_ in sorted(pooled.values(), key=lambda r: r["cell"]):

@@ -124,7 +124,6 @@ def expert_policy(env, name: str = "expert"):
     plan = P.build_plan(env.mj_model, env.robot, env.specs, env.init_states[:, 0])
     tb = prim.tables(plan)
 
-    @full_f32
     def init(obs):
         return initial_state(obs["eef_pos"].shape[0])
 

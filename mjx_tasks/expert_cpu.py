@@ -128,9 +128,9 @@ def main(argv: list[str] | None = None) -> None:
         n = sum(r["success"] for r in recs)
         table[task] = n
         if a.record:
-            paths.append_jsonl(Path(a.record), {**_provenance(argv), "suite": a.suite, "task": task, "episodes": len(recs),
-                                     "first_init": a.first, "success_rate": n / len(recs),
-                                     "failures": [r["init_index"] for r in recs if not r["success"]]})
+            paths.append_jsonl(a.record, {**_provenance(argv), "suite": a.suite, "task": task, "episodes": len(recs),
+                                          "first_init": a.first, "success_rate": n / len(recs),
+                                          "failures": [r["init_index"] for r in recs if not r["success"]]})
         print(f"{a.suite} task {task}: {n}/{len(recs)} ({time.perf_counter() - t0:.0f} s) "
               f"plan {' -> '.join(ex.plan.subgoal_names(0))}; failures "
               f"{[(r['init_index'], r['sub'], r['phase']) for r in recs if not r['success']]}", flush=True)

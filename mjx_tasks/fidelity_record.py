@@ -232,9 +232,10 @@ def record_scene(suite: str, jobs: Sequence[tuple[int, int]], *, steps: int | No
             eef=np.asarray(cat["eef"][:end + 1, w], np.float64), objects=np.asarray(cat["objects"][:end + 1, w], np.float64),
             atoms=np.asarray(cat["atoms"][:end + 1, w], bool), contacts=np.asarray(cat["contacts"][:end + 1, w], bool),
             first_success_step=int(first[w]) if 0 <= first[w] <= end else None,
-            meta={**({"error_step": error_step[w]} if w in error_step else {}), "device": device, "batch_worlds": n, "batch_wall_s": round(wall, 2),
+            meta={"device": device, "batch_worlds": n, "batch_wall_s": round(wall, 2),
                   "batch_first_block_s": round(t_first or 0.0, 2), "steps_cap": cap, "after_success": after_success,
-                  "date": datetime.date.today().isoformat()}))
+                  "date": datetime.date.today().isoformat(),
+                  **({"error_step": error_step[w]} if w in error_step else {})}))
     log(f"[fidelity record] {suite} scene {env.scene_id}: {n} episode(s), {done_steps} steps in {wall:.1f} s "
         f"({device}); first success at {[None if f < 0 else int(f) for f in first]}")
     return out
