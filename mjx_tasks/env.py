@@ -59,8 +59,9 @@ class EnvConfig:
     #   find the same contacts.
     # solver: NEWTON (the scene's and LIBERO's) or CG. CG minimises the same convex problem to the same
     #   tolerance with cheaper iterations: one mujoco_warp substep at 4096 worlds took 4.99 ms vs 6.14 ms
-    #   with Newton on an H100 (bench/results/warp_trace.jsonl); not the default until its trajectories are
-    #   checked against the reference.
+    #   with Newton on an H100 (bench/results/warp_trace.jsonl). Not the default: replaying the 22 GPU-recorded
+    #   expert episodes on CPU MuJoCo with CG instead of Newton changed 5 outcomes and moved objects by a
+    #   median 9.4 mm at the end (MJX-warp vs CPU MuJoCo, both Newton: 0.97 mm); `fidelity replay`'s cpu_cg-cpu.
     graph_mode: str | None = None
     solver_iterations: int | None = None
     broadphase: str | None = None

@@ -49,7 +49,8 @@ import numpy as np
 
 from mjx_tasks import fidelity_floor, paths
 from mjx_tasks.fidelity_record import Episode, free_bodies
-from mjx_tasks.fidelity_sims import MjxRunner, ReferenceRunner, body_pose_with_fixtures, raw_model, run_cpu, runner_for
+from mjx_tasks.fidelity_sims import (MjxRunner, ReferenceRunner, body_pose_with_fixtures, raw_model, run_cpu,
+                                     runner_for, with_solver)
 from mjx_tasks.fidelity_sources import Recorded, expert_source, probe_factory
 from mjx_tasks.fidelity_trace import EEF_TOL_M, OBJ_TOL_M, ActionSource, Readout, Trace, check_actions, compare
 from mjx_tasks.suites import get_suite, parse_tasks
@@ -115,6 +116,10 @@ def replay_against(ours: Ours, init_index: int, flat: np.ndarray, actions: np.nd
         # attributable to MJX-warp's physics.
         traces["cpu_f32"] = run_cpu(ours.model, ours.robot, spec, objects, flat.astype(np.float32).astype(np.float64),
                                     actions, sim="cpu_f32")
+        # The CG solver (EnvConfig(solver="CG"), ~1.2x faster physics in MJX-warp) on the same CPU replay:
+        # what switching from Newton would do to outcomes, before it is offered as the default.
+        traces["cpu_cg"] = run_cpu(with_solver(ours.model, mujoco.mjtSolver.mjSOL_CG), ours.robot, spec, objects,
+                                   flat, actions, sim="cpu_cg")
     floor = None
     if cpu and jitter > 0:
         floor = fidelity_floor.jitter_floor(
@@ -127,9 +132,10 @@ def replay_against(ours: Ours, init_index: int, flat: np.ndarray, actions: np.nd
     if len(traces) < 2:
         raise ValueError("nothing to compare the MJX run with: enable the CPU or the reference replay")
     # mjx-cpu: MJX-warp physics; cpu-cpu_raw: our scene edits; cpu_raw-reference: our controller;
-    # cpu_f32-cpu: how far float32 rounding of the init state alone carries the same replay.
+    # cpu_f32-cpu: how far float32 rounding of the init state alone carries the same replay; cpu_cg-cpu: the
+    # CG solver instead of Newton.
     pairs = [("mjx", "reference"), ("cpu", "reference"), ("cpu_raw", "reference"), ("mjx", "cpu"), ("cpu", "cpu_raw"),
-             ("cpu_f32", "cpu")]
+             ("cpu_f32", "cpu"), ("cpu_cg", "cpu")]
     comps = {f"{x}-{y}": compare(traces[x], traces[y], objects, eef_tol, obj_tol)
              for x, y in pairs if x in traces and y in traces}
     out: dict[str, Any] = {"suite": ours.suite, "task": ours.task, "init_index": int(init_index),
@@ -456,7 +462,8 @@ def format_table(res: dict) -> str:
     lines.append("errors in mm; success = first success step of each run (- = none); diverge@ = first step where "
                  "eef/object/contact/atom tolerances are exceeded")
     lines.append("attribution: mjx-cpu = MJX-warp physics, cpu-cpu_raw = our scene edits, cpu_raw-reference = our "
-                 "controller; cpu_f32-cpu = sensitivity floor (init state rounded to float32, CPU replay)")
+                 "controller; cpu_f32-cpu = sensitivity floor (init state rounded to float32, CPU replay); cpu_cg-cpu = the "
+                 "CG solver instead of Newton")
     if res.get("jitter"):
         lines.append(fidelity_floor.format_floor(res["jitter"]))
     if "predicates_agree_on_reference" in res:

@@ -3,6 +3,7 @@ CPU MuJoCo (run_cpu, on the edited or the raw scene) and the reference LIBERO en
 from __future__ import annotations
 
 import contextlib
+import copy
 import functools
 import io
 import time
@@ -93,6 +94,13 @@ class MjxRunner:
     def _view(self, state, r: dict) -> dict[str, Any]:
         return {"eef": r["eef"], "eef_rot": r["eef_rot"], "objects": dict(zip(self.objects, r["objects"])),
                 "state": state, "qpos": r["qpos"]}
+
+
+def with_solver(model: mujoco.MjModel, solver: mujoco.mjtSolver) -> mujoco.MjModel:
+    """A copy of `model` whose constraint solver is `solver` (the rest of its options unchanged)."""
+    m = copy.deepcopy(model)
+    m.opt.solver = solver
+    return m
 
 
 def run_cpu(model: mujoco.MjModel, robot: dict, spec: dict, objects: Sequence[str], flat_state: np.ndarray,

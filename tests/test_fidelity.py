@@ -49,7 +49,7 @@ def _spec(suite: str, task: int) -> dict:
 def test_step0_agrees_and_stays_close(result):
     comps = result["comparisons"]
     assert set(comps) == {"mjx-reference", "cpu-reference", "cpu_raw-reference", "mjx-cpu", "cpu-cpu_raw",
-                          "cpu_f32-cpu"}
+                          "cpu_f32-cpu", "cpu_cg-cpu"}
     for c in comps.values():
         values = [v for k, v in c.items() if k.endswith("_m") and isinstance(v, float)]
         assert values and np.isfinite(values).all(), c["pair"]
@@ -58,6 +58,9 @@ def test_step0_agrees_and_stays_close(result):
     assert c["eef_err_step0_m"] < 1e-4 and c["obj_err_step0_m"] < 1e-4, c
     assert c["eef_err_max_m"] < 2e-3 and c["obj_err_max_m"] < 2e-3, c
     assert c["contact_agree"] == 1.0 and c["atoms_agree"] == 1.0 and c["success_agree"]
+    # The CG replay ran another solver (not the Newton replay again) and lands on the same motion.
+    cg = comps["cpu_cg-cpu"]
+    assert 0.0 < cg["eef_err_max_m"] < 1e-3 and cg["obj_err_max_m"] < 1e-3, cg
     assert c["first_divergence_step"] is None
     # Our controller on CPU MuJoCo (float64) is the reference to round-off before any contact.
     assert comps["cpu-reference"]["eef_err_max_m"] < 1e-9 and comps["cpu_raw-reference"]["eef_err_max_m"] < 1e-9
