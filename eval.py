@@ -95,6 +95,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                    help="append one summary record (policy, episodes, wall_s, env_steps_per_s, gpu_mem_gb) here")
     r.add_argument("--time-budget", type=float, default=None, metavar="S",
                    help="start no new batch after S seconds; the same command again resumes (device calls)")
+    r.add_argument("--no-prefetch", action="store_true",
+                   help="build and compile each batch only when it is due (default: the next batch compiles on a "
+                        "worker thread while the current one runs; same results)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     return p.parse_args(argv)
 
@@ -274,7 +277,8 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
                               devices=a.devices, render_size=result_config["render_size"], modes=g["modes"],
                               record=max(a.video, 1 if a.rerun else 0),
                               video_dir=store.root / "videos" if a.video else None, rerun=rr,
-                              show_progress=not a.quiet, time_budget=a.time_budget)
+                              show_progress=not a.quiet, time_budget=a.time_budget,
+                              prefetch=not a.no_prefetch)
     extra = {"policy": a.policy, "seed": a.seed, "config_hash": grid.config_hash(result_config),
              "device": config["device"], "git_commit": config["git_commit"], "date": config["date"]}
     out = engine.run(cfg, factory, store, extra, runtimes)

@@ -11,8 +11,10 @@ any batch.
 from __future__ import annotations
 
 import dataclasses
+import sys
 import time
 import zlib
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -43,6 +45,7 @@ class EngineConfig:
     rerun: Any = None                    # an open rerun recording stream, or None
     show_progress: bool = True
     time_budget: float | None = None     # seconds: start no new batch after this (the run stays resumable)
+    prefetch: bool = True                # build + compile the next batch while the current one runs
 
 
 def cell_key(seed: int, cell: grid_lib.Cell) -> jax.Array:
@@ -144,10 +147,69 @@ def _device_list(cfg: EngineConfig, policy: PolicySpec) -> list:
     return devs
 
 
+@dataclass
+class _Prepared:
+    """A batch ready to run: its scene runtime, padded batch, program arguments and compiled program."""
+    batch: grid_lib.Batch
+    rt: SceneRuntime
+    devs: list
+    horizon: int
+    rec: list[int]
+    local: tuple[int, ...]
+    instructions: list[str]
+    inits: Any
+    args: tuple
+    program: Any
+    compile_s: float
+    prefetched: bool = False
+
+
+def _prepare(cfg: EngineConfig, b: grid_lib.Batch, ctx: dict) -> _Prepared:
+    """Build (or reuse) the batch's scene env, its arguments and its compiled program. Runs on the main thread
+    or, with cfg.prefetch, on a worker thread while the previous batch runs on the device."""
+    cells, runtimes, n_dev = cfg.cells, ctx["runtimes"], ctx["n_dev"]
+    key = (b.suite, b.scene_tasks)
+    rt = runtimes.get(key)
+    if rt is None:
+        if cfg.max_worlds > 64:
+            # Big batches: one scene's env at a time (GPU memory); a prefetch keeps the running one alive.
+            for k in [k for k in runtimes if k != ctx.get("running")]:
+                del runtimes[k]
+        d = len(jax.local_devices()[:n_dev])
+        rt = build_scene(cfg, b.suite, b.scene_tasks, -(-b.num_worlds // d), ctx["axes"], ctx["policy_factory"])
+        if len(_device_list(cfg, rt.policy)) != d:   # a host-callback policy runs on one device
+            rt = build_scene(cfg, b.suite, b.scene_tasks, b.num_worlds, ctx["axes"], ctx["policy_factory"])
+        runtimes[key] = rt
+    devs = _device_list(cfg, rt.policy)
+    n_local = rt.env.num_worlds
+    n = n_local * len(devs)
+    if n < b.num_worlds:
+        raise RuntimeError(f"batch of {b.num_worlds} worlds does not fit {len(devs)} x {n_local} worlds")
+    b = dataclasses.replace(b, num_worlds=n)
+    horizon = rt.env.horizon if cfg.max_steps is None else min(cfg.max_steps, rt.env.horizon)
+    rec = _recorded(b, cfg.record, ctx["first_batch_of"]) if cfg.record else []
+    local = tuple(sorted({w % n_local for w in rec}))
+    pert, instructions = batch_perturbation(b, cells, ctx["axes"], rt.info, cfg.seed, cfg.modes)
+    jobs = list(b.jobs) + [b.jobs[-1]] * (n - len(b.jobs))
+    tasks = jnp.asarray([b.scene_tasks.index(j.task) for j in jobs], jnp.int32)
+    inits = jnp.asarray([j.episode % rt.env.num_init_states for j in jobs], jnp.int32)
+    extra = {k: jnp.asarray(v) for k, v in (rt.policy.encode(instructions) if rt.policy.encode else {}).items()}
+    args = (rt.policy.params, jax.random.fold_in(jax.random.PRNGKey(cfg.seed), b.index), tasks, inits, pert, extra)
+    prog_key = (local, horizon)
+    t0 = time.perf_counter()
+    if prog_key not in rt.programs:
+        fn = over_devices(batch_program(rt.benv, rt.policy, horizon, local), devs)
+        rt.programs[prog_key] = fn.lower(*args).compile() if hasattr(fn, "lower") else fn
+    return _Prepared(b, rt, devs, horizon, rec, local, instructions, inits, args, rt.programs[prog_key],
+                     time.perf_counter() - t0)
+
+
 def run(cfg: EngineConfig, policy_factory: PolicyFactory, store: grid_lib.ResultStore,
         record_extra: dict, runtimes: dict | None = None) -> dict:
     """Run every unfinished cell; returns {"records": all finished cell records (in grid order), stats}.
-    `runtimes`: a cache of scene envs and compiled programs to reuse across calls (same policy and config)."""
+    `runtimes`: a cache of scene envs and compiled programs to reuse across calls (same policy and config).
+    With cfg.prefetch the next batch is built and compiled on a worker thread while the current one runs
+    (the results are the same; only the wall time changes)."""
     cells = cfg.cells
     axes = [a for a in dict.fromkeys(c.axis for c in cells) if a != grid_lib.NONE_AXIS]
     n_dev = len(jax.local_devices()) if cfg.devices is None else cfg.devices
@@ -164,87 +226,90 @@ def run(cfg: EngineConfig, policy_factory: PolicyFactory, store: grid_lib.Result
     pending: dict[int, list[dict]] = {}
     timing: dict[int, dict] = {}
     runtimes = {} if runtimes is None else runtimes
+    ctx = {"runtimes": runtimes, "n_dev": n_dev, "axes": axes, "policy_factory": policy_factory,
+           "first_batch_of": first_batch_of, "running": None}
     t_start = time.perf_counter()
     stats = {"batches_run": len(todo), "batches_total": len(batches), "cells_skipped": len(done),
-             "compile_s": 0.0, "rollout_s": 0.0, "env_steps": 0, "sim_steps": 0}
+             "compile_s": 0.0, "compile_overlapped_s": 0.0, "rollout_s": 0.0, "env_steps": 0, "sim_steps": 0}
     bar = Progress(len(todo), desc="eval batches", unit="batch") if cfg.show_progress and todo else None
     stats["stopped_early"] = False
-    for b in todo:
-        if cfg.time_budget is not None and time.perf_counter() - t_start > cfg.time_budget:
-            stats["stopped_early"] = True   # the remaining batches run when the same command is given again
-            break
-        key = (b.suite, b.scene_tasks)
-        rt = runtimes.get(key)
-        if rt is None:
-            if cfg.max_worlds > 64:
-                runtimes.clear()   # big batches: one scene's env at a time (GPU memory)
-            d = len(jax.local_devices()[:n_dev])
-            rt = build_scene(cfg, b.suite, b.scene_tasks, -(-b.num_worlds // d), axes, policy_factory)
-            if len(_device_list(cfg, rt.policy)) != d:   # a host-callback policy runs on one device
-                rt = build_scene(cfg, b.suite, b.scene_tasks, b.num_worlds, axes, policy_factory)
-            runtimes[key] = rt
-        devs = _device_list(cfg, rt.policy)
-        n_local = rt.env.num_worlds
-        n = n_local * len(devs)
-        if n < b.num_worlds:
-            raise RuntimeError(f"batch of {b.num_worlds} worlds does not fit {len(devs)} x {n_local} worlds")
-        b = dataclasses.replace(b, num_worlds=n)
-        horizon = rt.env.horizon if cfg.max_steps is None else min(cfg.max_steps, rt.env.horizon)
-        rec = _recorded(b, cfg.record, first_batch_of) if cfg.record else []
-        local = tuple(sorted({w % n_local for w in rec}))
-        pert, instructions = batch_perturbation(b, cells, axes, rt.info, cfg.seed, cfg.modes)
-        jobs = list(b.jobs) + [b.jobs[-1]] * (n - len(b.jobs))
-        tasks = jnp.asarray([b.scene_tasks.index(j.task) for j in jobs], jnp.int32)
-        inits = jnp.asarray([j.episode % rt.env.num_init_states for j in jobs], jnp.int32)
-        extra = {k: jnp.asarray(v) for k, v in (rt.policy.encode(instructions) if rt.policy.encode else {}).items()}
-        args = (rt.policy.params, jax.random.fold_in(jax.random.PRNGKey(cfg.seed), b.index), tasks, inits, pert, extra)
-        prog_key = (local, horizon)
-        t0 = time.perf_counter()
-        if prog_key not in rt.programs:
-            fn = over_devices(batch_program(rt.benv, rt.policy, horizon, local), devs)
-            rt.programs[prog_key] = fn.lower(*args).compile() if hasattr(fn, "lower") else fn
-        t1 = time.perf_counter()
-        summary, trace = rt.programs[prog_key](*args)
-        summary = jax.tree.map(np.asarray, summary)
-        t2 = time.perf_counter()
-        check_batch(summary, rt.policy.name)
-        wall = t2 - t1
-        stats["compile_s"] += t1 - t0
-        stats["rollout_s"] += wall
-        steps = summary["t"][:len(b.jobs)]
-        stats["env_steps"] += int(steps.sum())
-        stats["sim_steps"] += int(n * summary["t"].max())
-        for w, j in enumerate(b.jobs):
-            pending.setdefault(j.cell, []).append(
-                {"task": j.task, "episode": j.episode, "init_index": int(inits[w]),
-                 "success": bool(summary["success"][w]), "steps": int(steps[w]), "instruction": instructions[w],
-                 "final_eef_pos": [round(float(x), 5) for x in summary["eef_pos"][w]]})
-            tm = timing.setdefault(j.cell, {"wall_s": 0.0, "env_steps": 0, "batches": [], "compile_s": 0.0})
-            tm["wall_s"] += wall / len(b.jobs)
-            tm["env_steps"] += int(steps[w])
-            if b.index not in tm["batches"]:
-                tm["batches"].append(b.index)
-                tm["compile_s"] += (t1 - t0) / len(b.cells)   # apportioned: sums to the run's compile time
-        if trace is not None and rec:
-            _write_recordings(cfg, rt, b, cells, rec, local, n_local, jax.tree.map(np.asarray, trace), instructions)
-        for ci in b.cells:
-            c = cells[ci]
-            if c.id in done or len(pending.get(ci, [])) < c.episodes:
-                continue
-            tm = timing[ci]
-            rec_ = grid_lib.cell_record(c, pending.pop(ci), tm["wall_s"], tm["env_steps"],
-                                        {**record_extra, "batches": tm["batches"], "compile_s": tm["compile_s"],
-                                         "batch_worlds": n, "devices": len(devs), "max_steps": horizon})
-            store.append(rec_)
-            done[c.id] = rec_
-        if bar:
-            bar.update(1, postfix=f"batch {b.index} ({b.suite}, {len(b.cells)} cells, {n} worlds) "
-                                  f"{wall:.1f}s + compile {t1 - t0:.1f}s")
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="eval-prefetch") if cfg.prefetch else None
+    ahead: Future | None = None
+    try:
+        for i, b in enumerate(todo):
+            if cfg.time_budget is not None and time.perf_counter() - t_start > cfg.time_budget:
+                stats["stopped_early"] = True   # the remaining batches run when the same command is given again
+                break
+            prep = _take(ahead, cfg, b, ctx) if ahead is not None else _prepare(cfg, b, ctx)
+            ahead = None
+            b, rt = prep.batch, prep.rt
+            t1 = time.perf_counter()
+            out = prep.program(*prep.args)   # dispatched; runs on the device while the next batch compiles
+            within_budget = cfg.time_budget is None or time.perf_counter() - t_start <= cfg.time_budget
+            if pool is not None and i + 1 < len(todo) and within_budget:
+                ctx["running"] = (b.suite, b.scene_tasks)
+                ahead = pool.submit(_prepare, cfg, todo[i + 1], ctx)
+            summary, trace = out
+            summary = jax.tree.map(np.asarray, summary)
+            t2 = time.perf_counter()
+            check_batch(summary, rt.policy.name)
+            wall = t2 - t1
+            stats["compile_s"] += prep.compile_s
+            stats["compile_overlapped_s"] += prep.compile_s if prep.prefetched else 0.0
+            stats["rollout_s"] += wall
+            n = b.num_worlds
+            steps = summary["t"][:len(b.jobs)]
+            stats["env_steps"] += int(steps.sum())
+            stats["sim_steps"] += int(n * summary["t"].max())
+            for w, j in enumerate(b.jobs):
+                pending.setdefault(j.cell, []).append(
+                    {"task": j.task, "episode": j.episode, "init_index": int(prep.inits[w]),
+                     "success": bool(summary["success"][w]), "steps": int(steps[w]),
+                     "instruction": prep.instructions[w],
+                     "final_eef_pos": [round(float(x), 5) for x in summary["eef_pos"][w]]})
+                tm = timing.setdefault(j.cell, {"wall_s": 0.0, "env_steps": 0, "batches": [], "compile_s": 0.0})
+                tm["wall_s"] += wall / len(b.jobs)
+                tm["env_steps"] += int(steps[w])
+                if b.index not in tm["batches"]:
+                    tm["batches"].append(b.index)
+                    tm["compile_s"] += prep.compile_s / len(b.cells)   # apportioned: sums to the run's compile time
+            if trace is not None and prep.rec:
+                _write_recordings(cfg, rt, b, cells, prep.rec, prep.local, rt.env.num_worlds,
+                                  jax.tree.map(np.asarray, trace), prep.instructions)
+            for ci in b.cells:
+                c = cells[ci]
+                if c.id in done or len(pending.get(ci, [])) < c.episodes:
+                    continue
+                tm = timing[ci]
+                rec_ = grid_lib.cell_record(c, pending.pop(ci), tm["wall_s"], tm["env_steps"],
+                                            {**record_extra, "batches": tm["batches"], "compile_s": tm["compile_s"],
+                                             "batch_worlds": n, "devices": len(prep.devs), "max_steps": prep.horizon})
+                store.append(rec_)
+                done[c.id] = rec_
+            if bar:
+                bar.update(1, postfix=f"batch {b.index} ({b.suite}, {len(b.cells)} cells, {n} worlds) "
+                                      f"{wall:.1f}s + compile {prep.compile_s:.1f}s"
+                                      f"{' (ahead)' if prep.prefetched else ''}")
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
     if bar:
         bar.close()
     stats["wall_s"] = time.perf_counter() - t_start
     records = [done[c.id] for c in cells if c.id in done]
     return {"records": records, "stats": stats}
+
+
+def _take(ahead: Future, cfg: EngineConfig, b: grid_lib.Batch, ctx: dict) -> _Prepared:
+    """The prefetched batch; if preparing it on the worker failed, prepare it again here (a real error then
+    raises on the main thread, with its own traceback)."""
+    try:
+        prep = ahead.result()
+    except Exception as e:  # noqa: BLE001 - reported, then retried where it surfaces normally
+        print(f"[eval] preparing batch {b.index} ahead failed ({type(e).__name__}: {e}); preparing it again",
+              file=sys.stderr)
+        return _prepare(cfg, b, ctx)
+    return dataclasses.replace(prep, prefetched=True)
 
 
 def _write_recordings(cfg: EngineConfig, rt: SceneRuntime, b: grid_lib.Batch, cells: list, rec: list[int],

@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import json
 import shutil
+import threading
 
 import numpy as np
 import pytest
 
 import eval as eval_cli
+from mjx_tasks import engine
 
 GRID = ["--suites", "libero_spatial", "--tasks", "0,1", "--axes", "none,camera", "--levels", "2",
         "--episodes", "1", "--max-steps", "8", "--max-worlds", "2", "--policy", "random", "--seed", "3", "--quiet"]
@@ -36,7 +38,7 @@ def _strip(rec):
     return {k: v for k, v in rec.items() if k not in ("wall_s", "env_steps_per_s", "compile_s", "git_commit", "date")}
 
 
-def test_resumed_run_equals_uninterrupted_and_same_seed_same_table(tmp_path, runtimes):
+def test_resumed_run_equals_uninterrupted_and_same_seed_same_table(tmp_path, runtimes, monkeypatch, capsys):
     full = eval_cli.main(GRID + ["--runs-dir", str(tmp_path), "--name", "full"], runtimes=runtimes)
     a = _cells(tmp_path / "full")
     assert [r["cell"] for r in a] == ["libero_spatial/none/0", "libero_spatial/camera/2"]
@@ -62,6 +64,25 @@ def test_resumed_run_equals_uninterrupted_and_same_seed_same_table(tmp_path, run
     # The same command again: every cell is finished, nothing runs, the table is the same.
     again = eval_cli.main(GRID + ["--runs-dir", str(tmp_path), "--name", "part"], runtimes=runtimes)
     assert again["batches_run"] == 0 and len(_cells(part)) == 2
+
+    # Batch 1 was prepared on the worker thread while batch 0 ran; preparing every batch when it is due
+    # gives the same cells.
+    eval_cli.main(GRID + ["--runs-dir", str(tmp_path), "--name", "seq", "--no-prefetch"], runtimes=runtimes)
+    assert [_strip(r) for r in _cells(tmp_path / "seq")] == [_strip(r) for r in a]
+
+    # A preparation that fails on the worker is reported and redone on the main thread.
+    real = engine._prepare
+
+    def fails_on_worker(cfg, b, ctx):
+        if threading.current_thread() is not threading.main_thread():
+            raise RuntimeError("boom")
+        return real(cfg, b, ctx)
+
+    monkeypatch.setattr(engine, "_prepare", fails_on_worker)
+    capsys.readouterr()
+    eval_cli.main(GRID + ["--runs-dir", str(tmp_path), "--name", "flaky"], runtimes=runtimes)
+    assert "preparing batch 1 ahead failed (RuntimeError: boom)" in capsys.readouterr().err
+    assert [_strip(r) for r in _cells(tmp_path / "flaky")] == [_strip(r) for r in a]
 
 
 class TinyNumpyPolicy:
