@@ -66,6 +66,12 @@ class EnvConfig:
     solver_iterations: int | None = None
     broadphase: str | None = None
     solver: str | None = None
+    # box_box: how MJX-warp collides two boxes (the compound objects and fixtures of LIBERO are boxes).
+    #   "primitive" = MuJoCo's own box-box routine, as CPU MuJoCo and the reference LIBERO env use: a
+    #   contact manifold of several points per pair. "convex" = mujoco_warp's default, its GJK/EPA route
+    #   with one point per pair: a bowl dropped on a ramekin (libero_spatial task 5, init 2) then got 50
+    #   contacts where MuJoCo has 62 and landed 64 mm from MuJoCo's bowl (0.07 mm with "primitive").
+    box_box: str = "primitive"
 
 
 @jax.tree_util.register_dataclass
@@ -343,6 +349,13 @@ def put_warp_model(m: mujoco.MjModel, config: EnvConfig) -> mjx.Model:
             raise ValueError(f"solver {config.solver!r} is not one of ['NEWTON', 'CG']")
         m = copy.copy(m)
         m.opt.solver = getattr(mujoco.mjtSolver, f"mjSOL_{config.solver}")
+    if config.box_box not in ("primitive", "convex"):
+        raise ValueError(f"box_box {config.box_box!r} is not one of ['primitive', 'convex']")
+    if config.box_box == "primitive":
+        # mujoco_warp reads MuJoCo's "native CCD off" flag as "box-box through the primitive routine" (and
+        # ignores it otherwise); set on this copy only, CPU MuJoCo's own convex collisions stay native.
+        m = copy.copy(m)
+        m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_NATIVECCD)
     mx = mjx.put_model(m, impl="warp", graph_mode=graph_mode)
     if config.broadphase is not None:
         from mujoco.mjx.third_party import mujoco_warp as mjw

@@ -12,7 +12,7 @@ import pytest
 
 from mjx_tasks import cpu_reference
 from mjx_tasks.batched import check_actions
-from mjx_tasks.env import EnvConfig, LiberoEnv
+from mjx_tasks.env import EnvConfig, LiberoEnv, put_warp_model
 from mjx_tasks.rollout import PolicySpec, run_episodes
 from mjx_tasks.suites import SETTLE_ACTION
 
@@ -123,21 +123,52 @@ def test_speed_settings_reach_the_mjx_model_only():
     assert env.mx.opt.solver == mujoco.mjtSolver.mjSOL_CG
     # the CPU model (reference comparisons) keeps LIBERO's settings
     assert env.mj_model.opt.iterations == 100 and env.mj_model.opt.solver == mujoco.mjtSolver.mjSOL_NEWTON
+    native_off = int(mujoco.mjtDisableBit.mjDSBL_NATIVECCD)
+    assert env.mx.opt.disableflags & native_off and not env.mj_model.opt.disableflags & native_off
+    with pytest.raises(ValueError, match="box_box 'gjk' is not one of"):
+        put_warp_model(env.mj_model, EnvConfig(box_box="gjk"))
 
 
-def test_sweep_and_prune_finds_the_same_contacts(spatial_env, spatial_reset):
-    from mujoco import mjx
+def test_box_box_contacts_are_mujocos_manifold():
+    """LIBERO's objects are compound boxes, and MJX-warp must collide box pairs as MuJoCo does. The case:
+    libero_spatial task 5, init 2, where the black bowl drops ~11 cm onto the ramekin during LIBERO's
+    settling; at the impact (substep 90 of free fall) MuJoCo has 62 bowl contacts over 48 box pairs: several
+    points for some. mujoco_warp's default GJK route finds the same pairs with one point each (50 contacts),
+    and its bowl then bounced 64 mm away from MuJoCo's; the "primitive" route finds MuJoCo's 62."""
+    import copy
 
-    from mjx_tasks.env import put_warp_model
+    env = LiberoEnv(EnvConfig(suite="libero_spatial", tasks=(5,)), num_worlds=1)
+    m = copy.copy(env.mj_model)
+    for name, pose in env.specs[0]["fixture_poses"].items():
+        b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)
+        m.body_pos[b], m.body_quat[b] = pose["pos"], pose["quat"]
+    d = mujoco.MjData(m)
+    flat = env.init_states[0, 2].astype(np.float64)
+    d.qpos[:], d.qvel[:] = flat[1:1 + m.nq], flat[1 + m.nq:]
+    bowl = m.body_rootid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "akita_black_bowl_1_main")]
 
-    sap = put_warp_model(spatial_env.mj_model, dataclasses.replace(spatial_env.config, broadphase="SAP_TILE"))
+    def bowl_pairs(geoms):
+        return sorted((int(a), int(b)) for a, b in geoms if bowl in (m.body_rootid[m.geom_bodyid[a]],
+                                                                      m.body_rootid[m.geom_bodyid[b]]))
 
-    def substeps(mx, data):
-        return jax.vmap(lambda d: jax.lax.fori_loop(0, 5, lambda i, x: mjx.step(mx, x), d))(data)
+    for _ in range(120):   # free fall (no control) to the first substep the bowl touches the ramekin
+        mujoco.mj_step(m, d)
+        mujoco.mj_forward(m, d)
+        if ref := bowl_pairs(d.contact.geom):
+            break
+    assert len(ref) > len(set(ref)) > 20   # several points for some of the pairs
+    state = np.concatenate([[d.time], d.qpos, d.qvel])
 
-    a, b = (jax.jit(substeps)(mx, spatial_reset.data) for mx in (spatial_env.mx, sap))
-    assert int(a._impl.nacon.ravel()[0]) == int(b._impl.nacon.ravel()[0]) > 40  # objects resting on the table
-    np.testing.assert_allclose(np.asarray(a.qpos), np.asarray(b.qpos), atol=1e-6)  # contact order may differ
+    def warp_pairs(e):
+        out = jax.jit(lambda f: e.reset_to(f, 0, 2))(jnp.asarray(state, jnp.float32)).data._impl
+        n = int(np.asarray(out.nacon).ravel()[0])
+        return bowl_pairs(np.asarray(out.contact__geom)[:n])
+
+    assert warp_pairs(env) == ref
+    convex = copy.copy(env)
+    convex.mx = put_warp_model(env.mj_model, EnvConfig(box_box="convex"))
+    got = warp_pairs(convex)
+    assert sorted(set(got)) == sorted(set(ref)) and len(got) < len(ref)
 
 
 def _world(state, i):
