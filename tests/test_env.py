@@ -171,6 +171,20 @@ def test_box_box_contacts_are_mujocos_manifold():
     assert sorted(set(got)) == sorted(set(ref)) and len(got) < len(ref)
 
 
+def test_sweep_and_prune_finds_the_same_contacts(spatial_env, spatial_reset):
+    from mujoco import mjx
+
+    sap = put_warp_model(spatial_env.mj_model, dataclasses.replace(spatial_env.config, broadphase="SAP_TILE"))
+
+    def substeps(mx, data):
+        return jax.vmap(lambda d: jax.lax.fori_loop(0, 5, lambda i, x: mjx.step(mx, x), d))(data)
+
+    a, b = (jax.jit(substeps)(mx, spatial_reset.data) for mx in (spatial_env.mx, sap))
+    assert int(a._impl.nacon.ravel()[0]) == int(b._impl.nacon.ravel()[0]) > 40  # objects resting on the table
+    np.testing.assert_allclose(np.asarray(a.qpos), np.asarray(b.qpos), atol=1e-6)  # contact order may differ
+
+
+
 def _world(state, i):
     return jax.tree.map(lambda x: x[i] if hasattr(x, "shape") and x.shape[:1] == (2,) else x, state)
 
