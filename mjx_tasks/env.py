@@ -339,23 +339,25 @@ def put_warp_model(m: mujoco.MjModel, config: EnvConfig) -> mjx.Model:
         if config.graph_mode not in names:
             raise ValueError(f"graph_mode {config.graph_mode!r} is not one of {names}")
         graph_mode = mjxw_types.GraphMode[config.graph_mode]
+    opt: dict[str, int] = {}   # option fields of the MJX model only, set on one copy of `m`
     if config.solver_iterations is not None:
         if config.solver_iterations < 1:
             raise ValueError(f"solver_iterations must be >= 1, got {config.solver_iterations}")
-        m = copy.copy(m)
-        m.opt.iterations = config.solver_iterations
+        opt["iterations"] = config.solver_iterations
     if config.solver is not None:
         if config.solver not in ("NEWTON", "CG"):
             raise ValueError(f"solver {config.solver!r} is not one of ['NEWTON', 'CG']")
-        m = copy.copy(m)
-        m.opt.solver = getattr(mujoco.mjtSolver, f"mjSOL_{config.solver}")
+        opt["solver"] = getattr(mujoco.mjtSolver, f"mjSOL_{config.solver}")
     if config.box_box not in ("primitive", "convex"):
         raise ValueError(f"box_box {config.box_box!r} is not one of ['primitive', 'convex']")
     if config.box_box == "primitive":
         # mujoco_warp reads MuJoCo's "native CCD off" flag as "box-box through the primitive routine" (and
-        # ignores it otherwise); set on this copy only, CPU MuJoCo's own convex collisions stay native.
+        # ignores it otherwise); set on the copy only, CPU MuJoCo's own convex collisions stay native.
+        opt["disableflags"] = m.opt.disableflags | int(mujoco.mjtDisableBit.mjDSBL_NATIVECCD)
+    if opt:
         m = copy.copy(m)
-        m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_NATIVECCD)
+        for name, value in opt.items():
+            setattr(m.opt, name, value)
     mx = mjx.put_model(m, impl="warp", graph_mode=graph_mode)
     if config.broadphase is not None:
         from mujoco.mjx.third_party import mujoco_warp as mjw

@@ -98,7 +98,7 @@ class MjxRunner:
 
 def with_solver(model: mujoco.MjModel, solver: mujoco.mjtSolver) -> mujoco.MjModel:
     """A copy of `model` whose constraint solver is `solver` (the rest of its options unchanged)."""
-    m = copy.deepcopy(model)
+    m = copy.copy(model)   # MjModel's copy is a full one
     m.opt.solver = solver
     return m
 
