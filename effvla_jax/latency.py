@@ -346,6 +346,8 @@ def main(argv: list[str] | None = None, command: str | None = None) -> list[dict
                         head_attn_impl=args.head_attn_impl, base_params=base)
             results.append(record(r, command, args.tag))
             print(format_table(results[-1:]).splitlines()[-1], flush=True)
+            if args.out:  # per cell, so a run stopped at a time limit keeps what it measured
+                append_jsonl(args.out, results[-1:])
         del base
     if args.prefix:
         scale = todo[0][1] if args.scale in scales.OURS else "l/l/l"
@@ -353,10 +355,10 @@ def main(argv: list[str] | None = None, command: str | None = None) -> list[dict
             r = profile_prefix(scales.make_config("effvla", scale), args.dtype, args.runs, args.warmup,
                                attn_impl=args.attn_impl, layout=layouts[0], outputs=outputs)
             results.append(record(r, command, args.tag))
+            if args.out:
+                append_jsonl(args.out, results[-1:])
     print()
     print(format_table(results))
-    if args.out:
-        append_jsonl(args.out, results)
     return results
 
 
