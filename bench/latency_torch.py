@@ -105,7 +105,8 @@ def time_torch(fn, device: torch.device, runs: int, warmup: int) -> tuple[list[f
 def profile_torch(cfg, dtype: str, runs: int, warmup: int, compile_: bool, attn: str,
                   device: torch.device, seed: int = 0) -> list[dict]:
     torch.manual_seed(seed)
-    model = Prefix(cfg, attn).to(device=device, dtype=TORCH_DTYPES[dtype]).eval()
+    with torch.device(device):  # random init on the GPU itself: a 3.5B model initialised on the host takes minutes
+        model = Prefix(cfg, attn).to(dtype=TORCH_DTYPES[dtype]).eval()
     n_params = sum(p.numel() for p in model.parameters())
     g = torch.Generator().manual_seed(seed)
     v, T = cfg.vision, cfg.max_text_tokens
