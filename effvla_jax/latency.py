@@ -338,25 +338,25 @@ def main(argv: list[str] | None = None, command: str | None = None) -> list[dict
     todo = cells(args)
     layouts = parse_layouts(args)
     results = []
+
+    def keep(r: dict) -> None:
+        results.append(record(r, command, args.tag))
+        if args.out:  # per measurement, so a run stopped at a time limit keeps what it measured
+            append_jsonl(args.out, results[-1:])
+
     for sub, scale in todo:
         cfg = scales.make_config(sub, scale)
         base = None if len(layouts) == 1 else random_params(prepare(cfg, args.dtype), 0)
         for layout in layouts:
-            r = profile(cfg, args.dtype, args.runs, args.warmup, attn_impl=args.attn_impl, layout=layout,
-                        head_attn_impl=args.head_attn_impl, base_params=base)
-            results.append(record(r, command, args.tag))
+            keep(profile(cfg, args.dtype, args.runs, args.warmup, attn_impl=args.attn_impl, layout=layout,
+                         head_attn_impl=args.head_attn_impl, base_params=base))
             print(format_table(results[-1:]).splitlines()[-1], flush=True)
-            if args.out:  # per cell, so a run stopped at a time limit keeps what it measured
-                append_jsonl(args.out, results[-1:])
         del base
     if args.prefix:
         scale = todo[0][1] if args.scale in scales.OURS else "l/l/l"
         for outputs in ("kv", "scalar"):
-            r = profile_prefix(scales.make_config("effvla", scale), args.dtype, args.runs, args.warmup,
-                               attn_impl=args.attn_impl, layout=layouts[0], outputs=outputs)
-            results.append(record(r, command, args.tag))
-            if args.out:
-                append_jsonl(args.out, results[-1:])
+            keep(profile_prefix(scales.make_config("effvla", scale), args.dtype, args.runs, args.warmup,
+                                attn_impl=args.attn_impl, layout=layouts[0], outputs=outputs))
     print()
     print(format_table(results))
     return results

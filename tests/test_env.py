@@ -184,7 +184,6 @@ def test_sweep_and_prune_finds_the_same_contacts(spatial_env, spatial_reset):
     np.testing.assert_allclose(np.asarray(a.qpos), np.asarray(b.qpos), atol=1e-6)  # contact order may differ
 
 
-
 def _world(state, i):
     return jax.tree.map(lambda x: x[i] if hasattr(x, "shape") and x.shape[:1] == (2,) else x, state)
 
