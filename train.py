@@ -41,6 +41,7 @@ import numpy as np
 from effvla_jax import checkpoint, optim, policy, scales
 from effvla_jax import train_step as TS
 from effvla_jax.train_data import ActionNorm, Batcher, obs_meta
+from mjx_tasks import paths
 
 PEAK_BF16_TFLOPS = {"H100": 989.4, "H200": 989.4, "H800": 989.4, "A100": 312.0, "L40S": 362.0, "RTX 5090": 209.5}
 
@@ -104,6 +105,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--eval-episodes", type=int, default=5, help="episodes per task of the periodic eval")
     p.add_argument("--eval-max-steps", type=int, default=None, help=argparse.SUPPRESS)  # tests: short episodes
     p.add_argument("--rerun", default=None, help="also log scalars to this .rrd file (rerun-sdk)")
+    p.add_argument("--record", default=None,
+                   help="at the end, append this run's throughput (median samples/s, MFU) as one JSON line here")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--stop-at", type=int, default=None, help=argparse.SUPPRESS)   # tests: die after this step
     a = p.parse_args(argv)
@@ -112,6 +115,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     n = jax.local_device_count()
     if (a.batch // a.accum) % n:
         p.error(f"micro-batch {a.batch // a.accum} must be divisible by the {n} local devices")
+    a.command = "python train.py " + " ".join(argv)
     return a
 
 
@@ -245,7 +249,7 @@ def train(a: argparse.Namespace) -> dict:
                                                       "lr", "data", "init", "minutes", "min_lr_ratio",
                                                       "weight_decay", "clip", "no_augment", "action_norm")},
                  "obs": obs_meta(cfg, norm, data.cameras[:cfg.num_images], data.image_size),
-                 "demo_counts": data.counts, "warmup_steps": opt_cfg.warmup_steps}
+                 "demo_counts": data.counts, "warmup_steps": opt_cfg.warmup_steps, "command": a.command}
     print(f"[train] {a.substrate} {cfg.scale} stage {a.stage}: {n_params / 1e6:.1f}M params "
           f"({n_train / 1e6:.1f}M trainable), {len(data)} frames, batch {a.batch} x accum {a.accum} "
           f"on {jax.local_device_count()} {jax.devices()[0].device_kind}, steps {start_step}->{total}",
@@ -352,9 +356,32 @@ def train(a: argparse.Namespace) -> dict:
             "train_minutes": seconds() / 60.0}
     run.save(step, params, cfg, meta, opt_state, a.keep)
     final = checkpoint.save(out / "final", params, cfg, meta)
+    if a.record:
+        paths.append_jsonl(a.record, throughput_record(a, cfg, out / "log.jsonl", start_step, meta, n_params))
     print(f"[train] done: step {step}, loss {last_m.get('loss')}; checkpoint {final}\n"
           f"        evaluate: python eval.py --policy ckpt:{final} --suite <suite>", file=sys.stderr)
     return {"step": step, "final": str(final), "last": last_m}
+
+
+def throughput_record(a: argparse.Namespace, cfg, log_path: Path, start_step: int, meta: dict,
+                      n_params: int) -> dict:
+    """One train.jsonl line for this invocation: medians over its log lines after the first (which
+    holds compilation), so the figure is the steady state the run trained at."""
+    lines = [json.loads(x) for x in log_path.read_text().splitlines() if x.strip()]
+    lines = [r for r in lines if r.get("step", 0) > start_step and "samples_per_s" in r]
+    steady = lines[1:] or lines
+
+    def median(key: str) -> float | None:
+        v = [r[key] for r in steady if isinstance(r.get(key), (int, float))]
+        return float(np.median(v)) if v else None
+    return {"kind": "train_run", "substrate": a.substrate, "scale": cfg.scale, "stage": a.stage,
+            "batch": a.batch, "accum": a.accum, "samples_per_s": median("samples_per_s"), "mfu": median("mfu"),
+            "tflops": median("tflops"), "step_ms": (median("step_time_s") or 0.0) * 1e3,
+            "steps": meta["step"], "train_minutes": meta["train_minutes"],
+            "final_loss": lines[-1]["loss"] if lines else None, "params_m": n_params / 1e6,
+            "compute_dtype": cfg.compute_dtype, "device": jax.devices()[0].device_kind,
+            "devices": jax.local_device_count(), "date": time.strftime("%Y-%m-%d"),
+            "git_commit": paths.git_commit(), "command": a.command}
 
 
 def quick_eval(a: argparse.Namespace, run: Run, step: int, params, cfg, meta: dict) -> dict:
@@ -501,7 +528,9 @@ def record_success(argv: list[str]) -> dict:
            "success_rate": summ["success_rate"], "se": summ.get("se"),
            "train_minutes": meta.get("train_minutes"), "train_steps": meta.get("step"),
            "batch": meta.get("train", {}).get("batch"), "data": meta.get("train", {}).get("data"),
-           "device": jax.devices()[0].device_kind, "ckpt": str(a.ckpt), "eval_run": summ.get("run_dir")}
+           "device": jax.devices()[0].device_kind, "ckpt": str(a.ckpt), "eval_run": summ.get("run_dir"),
+           "date": time.strftime("%Y-%m-%d"), "git_commit": paths.git_commit(),
+           "command": summ.get("command"), "train_command": meta.get("command")}
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     with open(a.out, "a") as f:
         f.write(json.dumps(rec) + "\n")

@@ -1,16 +1,26 @@
 #!/usr/bin/env bash
-# GPU parts of issue 7 (training), each sized for one device call (<= 10 min); run them back to back on
-# one warm machine (demos and runs live under $WORK, which survives only while the machine stays warm):
-#   bash bench/train_session.sh bench:sim          (also bench:sim:others, bench:lll, bench:lll:big, bench:lll:A)
-#   bash bench/train_session.sh demos:libero_spatial    (then demos:libero_object:0-3, :4-6, :7-9 one per call)
-#   bash bench/train_session.sh train:effvla            # then train:effvla:resume (the 10-min budget
-#   bash bench/train_session.sh train:effvla:resume     #  spans both calls), eval:effvla:libero_spatial ...
+# The learned-policy route (issue 19): demos -> train.py -> eval.py on one warm GPU machine, in parts that
+# each fit one device call (<= 10 min); demos and runs live under $WORK, which survives only while the
+# machine stays warm, so run the parts back to back (or all in one background chain, see the README):
+#   bash bench/train_session.sh demos:libero_spatial       (demos:libero_object:0-3, :4-6, :7-9 one per call)
+#   bash bench/train_session.sh train:effvla               # 10-min budget (TRAIN_MINUTES), paused at
+#   bash bench/train_session.sh train:effvla:resume        #   SESSION_MINUTES (8.5; empty: one invocation)
+#   bash bench/train_session.sh eval:effvla:libero_spatial # 500 episodes of RUN/final, policy_success.jsonl
+#   bash bench/train_session.sh bench:sim                  (also bench:sim:others, bench:lll, bench:lll:big, bench:lll:A)
+# Knobs (environment): SCALE (sim), BATCH (64), LR (3e-4), TRAIN_MINUTES, SESSION_MINUTES, TRAIN_FLAGS,
+# DEMO_FLAGS (extra `train.py demos` flags), DEMO_EPISODES (50), EVAL_EPISODES (50 per task), EVAL_FLAGS,
+# EXPECT_EPISODES (500), EVAL_TIME_BUDGET (500 s; the eval resumes when run again). The CPU rehearsal (tests/test_train_route.py) runs these same parts at SCALE=tiny.
 # Needs the payload install of ../shared/device/README.md (PYTHONPATH=/tmp/site:$PWD) for everything but
 # bench:*, and the scene cache unpacked (bench/gpu_session.sh unpack) for demos:* and eval:*.
-# Results: $RESULTS/train.jsonl (throughput / MFU / fits) and $RESULTS/policy_success.jsonl.
+# Results: $RESULTS/train.jsonl (throughput / MFU / fits), $RESULTS/policy_success.jsonl, train logs.
 set -uo pipefail
 RESULTS=${RESULTS:-${OUT:-/tmp/results}}
 WORK=${WORK:-/tmp/effvla_train}
+SCALE=${SCALE:-sim}
+BATCH=${BATCH:-64}
+LR=${LR:-3e-4}
+TRAIN_MINUTES=${TRAIN_MINUTES:-10}
+SESSION_MINUTES=${SESSION_MINUTES-8.5}
 mkdir -p "$RESULTS" "$WORK/demos" "$WORK/runs"
 export PYTHONUNBUFFERED=1
 cd "$(dirname "$0")/.."
@@ -41,28 +51,33 @@ for part in "$@"; do
     demos:*)
       spec=${part#demos:}; suite=${spec%%:*}; tasks=""; name=$suite
       if [[ "$spec" == *:* ]]; then tasks=${spec#*:}; name="${suite}_${tasks}"; fi
-      python train.py demos --suites "$suite" ${tasks:+--tasks "$tasks"} --episodes 50 --image-every 2 \
-        --out "$WORK/demos/$name" --quiet
+      python train.py demos --suites "$suite" ${tasks:+--tasks "$tasks"} --episodes "${DEMO_EPISODES:-50}" \
+        --image-every 2 --out "$WORK/demos/$name" --quiet ${DEMO_FLAGS:-} || exit 1
       du -sh "$WORK/demos/$name" ;;
-    # 10-minute budget (compilation included) over two calls: pause at 8.5 min, then --resume.
-    train:effvla|train:oft_tf)
-      s=${part#train:}
-      python train.py --substrate "$s" --scale sim --stage B --data "$(demo_dirs)" --out "$WORK/runs/${s}_sim" \
-        --batch 64 --lr 3e-4 --minutes 10 --session-minutes 8.5 --ckpt-every 2000 --quiet ;;
-    train:effvla:resume|train:oft_tf:resume)
-      s=${part#train:}; s=${s%:resume}
-      python train.py --out "$WORK/runs/${s}_sim" --resume --session-minutes 9 --quiet
-      tail -n 2 "$WORK/runs/${s}_sim/log.jsonl"; cp "$WORK/runs/${s}_sim/log.jsonl" "$RESULTS/train_log_${s}_sim.jsonl" ;;
+    # TRAIN_MINUTES budget (compilation included); with SESSION_MINUTES it pauses there and :resume goes on.
+    train:*:resume)
+      s=${part#train:}; s=${s%:resume}; run="$WORK/runs/${s}_${SCALE}"
+      python train.py --out "$run" --resume --data "$(demo_dirs)" --session-minutes 9 --quiet \
+        --record "$RESULTS/train.jsonl" || exit 1
+      tail -n 2 "$run/log.jsonl"; cp "$run/log.jsonl" "$RESULTS/train_log_${s}_${SCALE}.jsonl" ;;
+    train:*)
+      s=${part#train:}; run="$WORK/runs/${s}_${SCALE}"
+      python train.py --substrate "$s" --scale "$SCALE" --stage B --data "$(demo_dirs)" --out "$run" \
+        --batch "$BATCH" --lr "$LR" --minutes "$TRAIN_MINUTES" ${SESSION_MINUTES:+--session-minutes "$SESSION_MINUTES"} \
+        --ckpt-every 2000 --quiet --record "$RESULTS/train.jsonl" ${TRAIN_FLAGS:-} || exit 1
+      tail -n 2 "$run/log.jsonl"; cp "$run/log.jsonl" "$RESULTS/train_log_${s}_${SCALE}.jsonl" ;;
     # eval:SUBSTRATE:SUITE: 500 unperturbed episodes (10 tasks x 50 init states) of the trained checkpoint;
     # the record is appended when the summary holds all 500 (check "episodes" in its output line).
     eval:*)
       spec=${part#eval:}; s=${spec%%:*}; suite=${spec#*:}
-      ck="$WORK/runs/${s}_sim/final"
+      ck="$WORK/runs/${s}_${SCALE}/final"
       # Resumable: if it stops at --time-budget, run the same part again (finished cells are skipped).
-      python eval.py --policy "ckpt:$ck" --grid libero --suite "$suite" --episodes 50 --quiet --time-budget 500 \
-        --name "train_${s}_sim_${suite}" --out "$WORK/eval_${s}_${suite}.json"
+      python eval.py --policy "ckpt:$ck" --grid libero --suite "$suite" --episodes "${EVAL_EPISODES:-50}" --quiet \
+        --time-budget "${EVAL_TIME_BUDGET:-500}" --runs-dir "$WORK/evals" --name "train_${s}_${SCALE}_${suite}" \
+        --out "$WORK/eval_${s}_${suite}.json" ${EVAL_FLAGS:-} || exit 1
+      cp "$WORK/eval_${s}_${suite}.json" "$RESULTS/"
       python train.py record-success --ckpt "$ck" --summary "$WORK/eval_${s}_${suite}.json" --suite "$suite" \
-        --expect-episodes 500 --out "$RESULTS/policy_success.jsonl" ;;
+        --expect-episodes "${EXPECT_EPISODES:-500}" --out "$RESULTS/policy_success.jsonl" || exit 1 ;;
     *) echo "unknown part $part" >&2; exit 2 ;;
   esac
 done

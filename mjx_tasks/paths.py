@@ -61,8 +61,12 @@ def append_jsonl(path: str | Path, record: dict) -> None:
 
 
 def git_commit() -> str:
-    """Short commit of the checkout, for benchmark records ("unknown" outside a git checkout)."""
+    """Short commit of the checkout, for benchmark records: $EFFVLA_COMMIT where set (a copy of the tree
+    without .git, e.g. the GPU machine's), else git's, else "unknown"."""
     import subprocess
+
+    if os.environ.get("EFFVLA_COMMIT"):
+        return os.environ["EFFVLA_COMMIT"]
 
     try:
         return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
