@@ -440,10 +440,13 @@ def bench(argv: list[str]) -> list[dict]:
     p.add_argument("--compute-dtype", default=None)
     p.add_argument("--peak-tflops", type=float, default=None)
     p.add_argument("--record", default=None, help="append one JSON line per batch size here")
+    p.add_argument("--full-vocab", action="store_true",
+                   help="the full Qwen2.5 vocabulary instead of the scale's reduced one (sim: effvla_jax/vocab.py)")
     a = p.parse_args(argv)
     dt_name = a.compute_dtype or ("bfloat16" if on_gpu() else "float32")
     cfg = scales.make_config(a.substrate, a.scale, compute_dtype=dt_name, param_dtype="float32",
-                             scan_layers=True if a.scan_layers else None, attn_impl=a.attn_impl)
+                             scan_layers=True if a.scan_layers else None, attn_impl=a.attn_impl,
+                             **({"token_map": None} if a.full_vocab else {}))
     if cfg.substrate == "fast":
         from effvla_jax.heads import fast as fh
         cfg = policy.with_fast_tokenizer(cfg, fh.synthetic_tokenizer(cfg.fast))
@@ -454,7 +457,9 @@ def bench(argv: list[str]) -> list[dict]:
         rec: dict[str, Any] = {"substrate": a.substrate, "scale": cfg.scale, "stage": a.stage, "batch": B,
                                "accum": a.accum, "devices": jax.local_device_count(),
                                "scan_layers": a.scan_layers, "attn_impl": a.attn_impl or "xla",
-                               "device": jax.devices()[0].device_kind, "compute_dtype": dt_name, "fsdp": a.fsdp}
+                               "device": jax.devices()[0].device_kind, "compute_dtype": dt_name, "fsdp": a.fsdp,
+                               "vocab_size": cfg.language.vocab_size, "date": time.strftime("%Y-%m-%d"),
+                               "git_commit": paths.git_commit(), "command": "python train.py bench " + " ".join(argv)}
         try:
             params = policy.create(jax.random.PRNGKey(0), cfg)
             opt_state = optim.init(params, mask)

@@ -6,7 +6,7 @@
 #   bash bench/train_session.sh train:effvla               # 10-min budget (TRAIN_MINUTES), paused at
 #   bash bench/train_session.sh train:effvla:resume        #   SESSION_MINUTES (8.5; empty: one invocation)
 #   bash bench/train_session.sh eval:effvla:libero_spatial # 500 episodes of RUN/final, policy_success.jsonl
-#   bash bench/train_session.sh bench:sim                  (also bench:sim:others, bench:lll, bench:lll:big, bench:lll:A)
+#   bash bench/train_session.sh bench:sim                  (also bench:sim:vocab, bench:sim:others, bench:lll, bench:lll:big, bench:lll:A)
 # Knobs (environment): SCALE (sim), BATCH (64), LR (3e-4), TRAIN_MINUTES, SESSION_MINUTES, TRAIN_FLAGS,
 # DEMO_FLAGS (extra `train.py demos` flags), DEMO_EPISODES (50), EVAL_EPISODES (50 per task), EVAL_FLAGS,
 # EXPECT_EPISODES (500), EVAL_TIME_BUDGET (500 s; the eval resumes when run again). The CPU rehearsal (tests/test_train_route.py) runs these same parts at SCALE=tiny.
@@ -32,6 +32,11 @@ for part in "$@"; do
     bench:sim)
       python train.py bench --substrate effvla --scale sim --batches 64,128,256 --record "$RESULTS/train.jsonl"
       python train.py bench --substrate oft_tf --scale sim --batches 64,128,256 --record "$RESULTS/train.jsonl" ;;
+    # The reduced vocabulary against the full Qwen2.5 one, same model otherwise (~2 min).
+    bench:sim:vocab)
+      python train.py bench --substrate effvla --scale sim --batches 64 --steps 20 --record "$RESULTS/train.jsonl"
+      python train.py bench --substrate effvla --scale sim --batches 64 --steps 20 --full-vocab \
+        --record "$RESULTS/train.jsonl" ;;
     bench:sim:others)
       for s in fast oft oft_tf_r4 effvla_r4 pi0 pi0_vlminit; do
         python train.py bench --substrate $s --scale sim --batches 64 --steps 5 --record "$RESULTS/train.jsonl"

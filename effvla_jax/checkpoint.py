@@ -76,6 +76,8 @@ def config_from_dict(d: dict, tok: fast_tokenizer.FastTokenizer | None = None,
                      where: str = "config") -> policy.PolicyConfig:
     """Inverse of `config_to_dict`; `tok` re-attaches a FAST tokenizer."""
     d = dict(d)
+    if d.get("token_map") is not None:          # JSON list -> the config's hashable tuple
+        d["token_map"] = tuple(int(x) for x in d["token_map"])
     for name, kind in _NESTED.items():
         if name in d:
             d[name] = _build(kind, d[name], f"{where}.{name}")

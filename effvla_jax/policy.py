@@ -75,6 +75,7 @@ class PolicyConfig:
     fast_tokenizer: fast_head.FrozenTokenizer | None = None
     fast_token_end: int | None = None   # FAST ids occupy [end - V, end); default: LM vocab - 1
     fast_eos_id: int | None = None      # default: LM vocab - 1
+    token_map: tuple[int, ...] | None = None   # effvla_jax.vocab: Qwen ids kept (text ids 0..len); None = all
 
     def __post_init__(self) -> None:
         if self.substrate not in SUBSTRATES:
@@ -99,6 +100,14 @@ class PolicyConfig:
             raise ValueError(f"PolicyConfig.proprio_dim must be >= 0, got {self.proprio_dim}")
         if self.projector not in ("mlp", "linear"):
             raise ValueError(f"PolicyConfig.projector must be 'mlp' or 'linear', got {self.projector!r}")
+        if self.token_map is not None:
+            tm = self.token_map
+            if not isinstance(tm, tuple) or list(tm) != sorted(set(tm)) or (tm and tm[0] < 0):
+                raise ValueError("PolicyConfig.token_map must be a tuple of sorted distinct ids >= 0")
+            text_end = self.fast_ids()[0] if s == "fast" else self.language.vocab_size
+            if 1 + len(tm) > text_end:
+                raise ValueError(f"PolicyConfig: token_map needs {1 + len(tm)} text ids, the LM vocabulary has "
+                                 f"{text_end}{' before the FAST ids' if s == 'fast' else ''}")
         as_dtype(self.compute_dtype), as_dtype(self.param_dtype)
         if self.vision.naflex:
             raise ValueError("PolicyConfig: the policy uses the fixed-resolution tower (naflex=False)")

@@ -16,8 +16,10 @@ A: transformer heads are Qwen2.5 blocks of width h_L, so size = depth. The paper
 tiny: a ~0.2M-parameter model for CPU tests (32 px images, 1-layer ViT, 3-layer LM, vocab 512;
       XLA's CPU compile time, not size, is what tests pay for).
 sim:  trains on one GPU in minutes: V = 12 x 384 ViT at 128 px / patch 16 (64 tokens per image,
-      ~21M), L = 6 x 512 Qwen2-style decoder with the real Qwen2.5 vocabulary (so the real
-      tokenizer works; ~96M of which 78M embeddings), 2-block KV-share head (pi0: 3).
+      ~21M), L = 6 x 512 Qwen2-style decoder read through the real Qwen2.5 tokenizer but with the
+      reduced vocabulary of LIBERO's instructions (effvla_jax/vocab.py: 412 ids instead of 151,936,
+      which would be 78M of its ~96M parameters; FAST's action ids follow the text ids), 2-block
+      KV-share head (pi0: 3). `make_config(..., token_map=None)` keeps the full vocabulary.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+from effvla_jax import vocab
 from effvla_jax.heads.common import HeadConfig
 from effvla_jax.language import LanguageConfig
 from effvla_jax.policy import HEAD_KIND, SUBSTRATES, VLM_INIT, PolicyConfig
@@ -73,6 +76,16 @@ _DECODER_HIDDEN = {"tiny": 32, "sim": 256}     # state encoder / action decoder;
 _QWEN_FIRST_SPECIAL = 151643
 _QWEN_IM_END = 151645
 _FAST = {"tiny": dict(vocab_size=256, max_tokens=32)}
+
+
+def _fast_kwargs(A: str, L: str) -> dict:
+    return _FAST.get(A if A in OURS else L, {})
+
+
+def _fast_vocab(A: str, L: str) -> int:
+    from effvla_jax.fast_tokenizer import FastConfig
+
+    return _fast_kwargs(A, L).get("vocab_size", FastConfig.vocab_size)
 
 
 def head_depth(kind: str, L: str, A: str, lm_layers: int) -> int:
@@ -140,14 +153,20 @@ def make_config(substrate: str, scale: str = "l/l/l", *, attn_impl: str | None =
         lcfg = dataclasses.replace(lcfg, scan_layers=scan_layers)
     if image_size is not None:
         vcfg = dataclasses.replace(vcfg, image_size=image_size)
+    token_map = None
+    if L == "sim" and "token_map" not in overrides:
+        token_map = vocab.sim_ids()
+        fast_rows = _fast_vocab(A, L) + 1 if substrate == "fast" else 0      # FAST ids, then its EOS
+        lcfg = dataclasses.replace(lcfg, vocab_size=vocab.size(token_map) + fast_rows)
     fields: dict[str, Any] = dict(substrate=substrate, vision=vcfg, language=lcfg,
                                   head=head_config(substrate, L, A, lcfg),
-                                  scale=V if V == L == A and V in OURS else f"{V}/{L}/{A}")
+                                  scale=V if V == L == A and V in OURS else f"{V}/{L}/{A}",
+                                  token_map=token_map)
     if substrate == "fast":
         from effvla_jax.fast_tokenizer import FastConfig
         chunk = overrides.get("chunk", 8)
         action_dim = overrides.get("action_dim", 7)
-        fields["fast"] = FastConfig(chunk=chunk, action_dim=action_dim, **_FAST.get(A if A in OURS else L, {}))
+        fields["fast"] = FastConfig(chunk=chunk, action_dim=action_dim, **_fast_kwargs(A, L))
         if lcfg.vocab_size >= _QWEN_VOCAB:
             fields["fast_token_end"] = _QWEN_FIRST_SPECIAL
             fields["fast_eos_id"] = _QWEN_IM_END

@@ -4,7 +4,8 @@
   vision image size), uint8 [B, 2, S, S, 3];
 - proprio: the format's layout (eef8 = eef pos, axis-angle, gripper qpos: the model's proprio_dim 8);
 - tokens: the world's instruction (the language axis's rewrite where there is one) as Qwen2.5 ChatML
-  (`QwenTokenizer.chat_prompt`), right-padded / cut to cfg.max_text_tokens, tokenised once per batch on
+  (`QwenTokenizer.chat_prompt`), through cfg.token_map where the model has a reduced vocabulary
+  (effvla_jax/vocab.py), right-padded / cut to cfg.max_text_tokens, tokenised once per batch on
   the host and carried through the rollout as per-world arrays;
 - actions: the chunk, clipped to the env's [-1, 1].
 The whole model runs inside the jitted rollout, with the simulator.
@@ -19,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from effvla_jax import policy as policy_lib
+from effvla_jax import vocab as vocab_lib
 from mjx_tasks import obs_format
 from mjx_tasks.rollout import PolicySpec
 
@@ -38,7 +40,10 @@ def encode_instructions(cfg: policy_lib.PolicyConfig, instructions: list[str]) -
     mask = np.zeros((len(instructions), T), bool)
     for i, text in enumerate(instructions):
         t = tok.chat_prompt(text)[:T]
-        if vocab < len(tok):
+        if cfg.token_map is not None:
+            # A reduced vocabulary (effvla_jax.vocab, e.g. the sim scale's): Qwen ids -> compact ids.
+            t = vocab_lib.compact(cfg.token_map, t).tolist()
+        elif vocab < len(tok):
             # Test-sized models (scales.py `tiny`) have a toy vocabulary; fold ids into it.
             t = [x % vocab for x in t]
         ids[i, :len(t)], mask[i, :len(t)] = t, True

@@ -103,8 +103,11 @@ def test_ours_scales():
     _, tiny = _shapes("effvla", "tiny")
     assert _n(tiny) < 1e6
     cfg, sim = _shapes("effvla", "sim")
-    assert 20e6 <= _n(sim["vision"]) <= 40e6 and 50e6 <= _n(sim["language"]) <= 100e6
-    assert cfg.language.vocab_size == 151936                       # the real tokenizer's ids fit
+    # The reduced LIBERO vocabulary (effvla_jax/vocab.py) keeps the LM at its layers' size.
+    assert 20e6 <= _n(sim["vision"]) <= 40e6 and 15e6 <= _n(sim["language"]) <= 30e6
+    assert cfg.language.vocab_size == len(cfg.token_map) + 1 < 1000
+    full = scales.make_config("effvla", "sim", token_map=None)
+    assert full.language.vocab_size == 151936                      # the real tokenizer's ids fit
     f = scales.make_config("fast", "l/l/l")
     offset, V, eos = f.fast_ids()
     assert offset + V == 151643 and eos == 151645                  # below Qwen's special tokens
