@@ -6,10 +6,14 @@
 #   bash bench/train_session.sh train:effvla               # 10-min budget (TRAIN_MINUTES), paused at
 #   bash bench/train_session.sh train:effvla:resume        #   SESSION_MINUTES (8.5; empty: one invocation)
 #   bash bench/train_session.sh eval:effvla:libero_spatial # 500 episodes of RUN/final, policy_success.jsonl
-#   bash bench/train_session.sh bench:sim                  (also bench:sim:vocab, bench:sim:others, bench:lll, bench:lll:big, bench:lll:A)
-# Knobs (environment): SCALE (sim), BATCH (64), LR (3e-4), TRAIN_MINUTES, SESSION_MINUTES, TRAIN_FLAGS,
+#   bash bench/train_session.sh bench:sim      (also bench:sim:vocab, :others, bench:lll, bench:lll:big, bench:lll:A)
+# On-the-fly data (no demos:* parts, nothing on disk): DATA=expert:libero_spatial,expert:libero_object makes
+# train.py generate the expert demos in its own process (then the train part's time includes them).
+# Knobs (environment): DATA (default: the demo directories under $WORK/demos), SCALE (sim), BATCH (64),
+# LR (3e-4), TRAIN_MINUTES (10), SESSION_MINUTES (8.5; empty: no pause), TRAIN_FLAGS (extra train.py flags),
 # DEMO_FLAGS (extra `train.py demos` flags), DEMO_EPISODES (50), EVAL_EPISODES (50 per task), EVAL_FLAGS,
-# EXPECT_EPISODES (500), EVAL_TIME_BUDGET (500 s; the eval resumes when run again). The CPU rehearsal (tests/test_train_route.py) runs these same parts at SCALE=tiny.
+# EXPECT_EPISODES (500), EVAL_TIME_BUDGET (500 s; the eval resumes when run again). The CPU rehearsal
+# (tests/test_train_route.py) runs these same parts at SCALE=tiny.
 # Needs the payload install of ../shared/device/README.md (PYTHONPATH=/tmp/site:$PWD) for everything but
 # bench:*, and the scene cache unpacked (bench/gpu_session.sh unpack) for demos:* and eval:*.
 # Results: $RESULTS/train.jsonl (throughput / MFU / fits), $RESULTS/policy_success.jsonl, train logs.
@@ -62,12 +66,12 @@ for part in "$@"; do
     # TRAIN_MINUTES budget (compilation included); with SESSION_MINUTES it pauses there and :resume goes on.
     train:*:resume)
       s=${part#train:}; s=${s%:resume}; run="$WORK/runs/${s}_${SCALE}"
-      python train.py --out "$run" --resume --data "$(demo_dirs)" --session-minutes 9 --quiet \
+      python train.py --out "$run" --resume --data "${DATA:-$(demo_dirs)}" --session-minutes 9 --quiet \
         --record "$RESULTS/train.jsonl" || exit 1
       tail -n 2 "$run/log.jsonl"; cp "$run/log.jsonl" "$RESULTS/train_log_${s}_${SCALE}.jsonl" ;;
     train:*)
       s=${part#train:}; run="$WORK/runs/${s}_${SCALE}"
-      python train.py --substrate "$s" --scale "$SCALE" --stage B --data "$(demo_dirs)" --out "$run" \
+      python train.py --substrate "$s" --scale "$SCALE" --stage B --data "${DATA:-$(demo_dirs)}" --out "$run" \
         --batch "$BATCH" --lr "$LR" --minutes "$TRAIN_MINUTES" ${SESSION_MINUTES:+--session-minutes "$SESSION_MINUTES"} \
         --ckpt-every 2000 --quiet --record "$RESULTS/train.jsonl" ${TRAIN_FLAGS:-} || exit 1
       tail -n 2 "$run/log.jsonl"; cp "$run/log.jsonl" "$RESULTS/train_log_${s}_${SCALE}.jsonl" ;;

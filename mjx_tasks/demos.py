@@ -81,20 +81,25 @@ class Episode:
 
 
 class ShardWriter:
-    """Collects episodes and writes them as shards + index.json (see the module docstring)."""
+    """Collects episodes and writes them as shards + index.json (see the module docstring).
 
-    def __init__(self, out: str | os.PathLike, cameras: tuple[str, ...], image_size: int, image_every: int,
+    out=None keeps the shards in memory instead (`DemoSet([writer])` reads them): the on-the-fly
+    mode of train.py, where demos are generated in the training process and never touch a disk."""
+
+    def __init__(self, out: str | os.PathLike | None, cameras: tuple[str, ...], image_size: int, image_every: int,
                  shard_episodes: int = 64, config: dict | None = None):
-        self.out = Path(out)
-        self.out.mkdir(parents=True, exist_ok=True)
-        if (self.out / "index.json").exists():
-            raise DemoError(f"{self.out}: already holds a demo set (index.json); choose another --out")
+        self.out = None if out is None else Path(out)
+        if self.out is not None:
+            self.out.mkdir(parents=True, exist_ok=True)
+            if (self.out / "index.json").exists():
+                raise DemoError(f"{self.out}: already holds a demo set (index.json); choose another --out")
         self.cameras, self.image_size, self.image_every = tuple(cameras), int(image_size), int(image_every)
         self.shard_episodes = max(1, int(shard_episodes))
         self.tasks: list[dict] = []
         self._task_ids: dict[tuple[str, int], int] = {}
         self.counts: dict[str, dict[str, int]] = {}
         self.shards: list[dict] = []
+        self.memory: list[dict[str, np.ndarray]] = []      # the shards' arrays when out is None
         self.pending: list[Episode] = []
         self.config = config or {}
 
@@ -150,6 +155,11 @@ class ShardWriter:
         for cam in self.cameras:
             tensors[cam] = np.concatenate([e.images[cam] for e in eps]).astype(np.uint8)
         name = f"shard_{len(self.shards):05d}"
+        entry = {"file": name, "episodes": len(eps), "steps": int(offs[-1]), "frames": int(foffs[-1])}
+        if self.out is None:
+            self.memory.append(tensors)
+            self.shards.append(entry)
+            return
         tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{name}-", dir=self.out))
         try:
             for k, v in tensors.items():
@@ -160,25 +170,31 @@ class ShardWriter:
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
-        self.shards.append({"file": name, "episodes": len(eps), "steps": int(offs[-1]), "frames": int(foffs[-1])})
+        self.shards.append(entry)
+
+    def index(self) -> dict:
+        """The index.json document of what has been flushed so far."""
+        return {"format": FORMAT, "cameras": list(self.cameras), "image_size": self.image_size,
+                "image_every": self.image_every, "action_dim": 7, "proprio_dim": PROPRIO_DIM,
+                "proprio": PROPRIO_LAYOUT, "tasks": self.tasks, "shards": self.shards, "counts": self.counts,
+                "config": self.config}
 
     def _write_index(self) -> None:
-        doc = {"format": FORMAT, "cameras": list(self.cameras), "image_size": self.image_size,
-               "image_every": self.image_every, "action_dim": 7, "proprio_dim": PROPRIO_DIM,
-               "proprio": PROPRIO_LAYOUT, "tasks": self.tasks, "shards": self.shards, "counts": self.counts,
-               "config": self.config}
+        if self.out is None:
+            return
         tmp = self.out / "index.json.tmp"
-        tmp.write_text(json.dumps(doc, indent=1))
+        tmp.write_text(json.dumps(self.index(), indent=1))
         tmp.replace(self.out / "index.json")
 
 
 # ----------------------------------------------------------------------------- reading
 
 class DemoSet:
-    """Memory-mapped view of one or more demo directories: frames are the training samples."""
+    """Memory-mapped view of one or more demo directories (or in-memory `ShardWriter(None, ...)`s):
+    frames are the training samples."""
 
-    def __init__(self, paths: str | os.PathLike | list, cameras: tuple[str, ...] | None = None):
-        paths = [paths] if isinstance(paths, (str, os.PathLike)) else list(paths)
+    def __init__(self, paths: str | os.PathLike | ShardWriter | list, cameras: tuple[str, ...] | None = None):
+        paths = [paths] if isinstance(paths, (str, os.PathLike, ShardWriter)) else list(paths)
         if not paths:
             raise DemoError("no demo directories given")
         self.tasks: list[dict] = []
@@ -186,25 +202,16 @@ class DemoSet:
         self.counts: dict[str, dict[str, int]] = {}
         f_shard, f_row = [], []
         self.image_size = None
-        for path in paths:
-            path = Path(path)
-            idx_path = path / "index.json"
-            if not idx_path.is_file():
-                raise DemoError(f"{path}: no index.json (not a demo directory; make one with `python train.py demos`)")
-            try:
-                idx = json.loads(idx_path.read_text())
-            except json.JSONDecodeError as e:
-                raise DemoError(f"{idx_path}: not valid JSON ({e})") from None
-            if idx.get("format") != FORMAT:
-                raise DemoError(f"{idx_path}: format {idx.get('format')!r}, expected {FORMAT!r}")
+        for source in paths:
+            where, idx, load = _open_source(source)
             cams = tuple(idx["cameras"]) if cameras is None else tuple(cameras)
             missing_cam = [c for c in cams if c not in idx["cameras"]]
             if missing_cam:
-                raise DemoError(f"{idx_path}: no camera(s) {missing_cam}; it has {idx['cameras']}")
+                raise DemoError(f"{where}: no camera(s) {missing_cam}; it has {idx['cameras']}")
             if self.image_size is None:
                 self.image_size, self.cameras = int(idx["image_size"]), cams
             elif (int(idx["image_size"]), cams) != (self.image_size, self.cameras):
-                raise DemoError(f"{idx_path}: image_size {idx['image_size']} / cameras {cams} differ from the "
+                raise DemoError(f"{where}: image_size {idx['image_size']} / cameras {cams} differ from the "
                                 f"first demo set's {self.image_size} / {self.cameras}")
             t0 = len(self.tasks)
             self.tasks += idx["tasks"]
@@ -213,19 +220,9 @@ class DemoSet:
                 c["attempted"] += v["attempted"]
                 c["kept"] += v["kept"]
             R = self.image_size
-            for sh in idx["shards"]:
-                f = path / sh["file"]
-                if not f.is_dir():
-                    raise DemoError(f"{idx_path}: lists shard {sh['file']!r} ({sh['episodes']} episodes), which "
-                                    f"is missing: {f}")
-                need = ("proprio", "actions", "frame_step", "ep_offsets", "ep_frame_offsets", "ep_task") + cams
-                lack = [k for k in need if not (f / f"{k}.npy").is_file()]
-                if lack:
-                    raise DemoError(f"{f}: lacks arrays {lack}")
-                try:
-                    t = {k: np.load(f / f"{k}.npy", mmap_mode="r") for k in need}
-                except ValueError as e:
-                    raise DemoError(f"{f}: unreadable array ({e})") from None
+            need = ("proprio", "actions", "frame_step", "ep_offsets", "ep_frame_offsets", "ep_task") + cams
+            for i, sh in enumerate(idx["shards"]):
+                f, t = load(i, sh, need)
                 F, S = sh["frames"], sh["steps"]
                 for cam in cams:
                     im = t[cam]
@@ -248,7 +245,8 @@ class DemoSet:
         self.frame_shard = np.concatenate(f_shard) if f_shard else np.zeros(0, np.int32)
         self.frame_row = np.concatenate(f_row) if f_row else np.zeros(0, np.int64)
         if len(self.frame_shard) == 0:
-            raise DemoError(f"{paths}: the demo set holds no frames (no successful episodes?)")
+            where = [s if not isinstance(s, ShardWriter) else "in-memory demos" for s in paths]
+            raise DemoError(f"{where}: the demo set holds no frames (no successful episodes?)")
 
     def __len__(self) -> int:
         return len(self.frame_shard)
@@ -282,6 +280,45 @@ class DemoSet:
             actions[i] = sh["actions"][rows]
             task[i] = sh["frame_task"][r]
         return {"images": images, "proprio": proprio, "actions": actions, "task": task}
+
+
+def _open_source(source: str | os.PathLike | ShardWriter):
+    """(name for messages, index document, load(i, shard_entry, names) -> (name, {array name: array}))."""
+    if isinstance(source, ShardWriter):
+        if source.pending:
+            raise DemoError("in-memory demos: flush() the writer before reading it")
+
+        def from_memory(i: int, sh: dict, need: tuple[str, ...]):
+            arrays = source.memory[i]
+            lack = [k for k in need if k not in arrays]
+            if lack:
+                raise DemoError(f"in-memory demos {sh['file']}: lacks arrays {lack}")
+            return f"in-memory demos {sh['file']}", {k: arrays[k] for k in need}
+        return "in-memory demos", source.index(), from_memory
+    path = Path(source)
+    idx_path = path / "index.json"
+    if not idx_path.is_file():
+        raise DemoError(f"{path}: no index.json (not a demo directory; make one with `python train.py demos`)")
+    try:
+        idx = json.loads(idx_path.read_text())
+    except json.JSONDecodeError as e:
+        raise DemoError(f"{idx_path}: not valid JSON ({e})") from None
+    if idx.get("format") != FORMAT:
+        raise DemoError(f"{idx_path}: format {idx.get('format')!r}, expected {FORMAT!r}")
+
+    def from_disk(i: int, sh: dict, need: tuple[str, ...]):
+        f = path / sh["file"]
+        if not f.is_dir():
+            raise DemoError(f"{idx_path}: lists shard {sh['file']!r} ({sh['episodes']} episodes), which "
+                            f"is missing: {f}")
+        lack = [k for k in need if not (f / f"{k}.npy").is_file()]
+        if lack:
+            raise DemoError(f"{f}: lacks arrays {lack}")
+        try:
+            return f, {k: np.load(f / f"{k}.npy", mmap_mode="r") for k in need}
+        except ValueError as e:
+            raise DemoError(f"{f}: unreadable array ({e})") from None
+    return idx_path, idx, from_disk
 
 
 # ----------------------------------------------------------------------------- generation
@@ -387,12 +424,35 @@ def generate(suite: str, tasks: list[int], episodes: int, writer: ShardWriter, *
         del env, benv
 
 
+def generate_in_memory(specs: list[str], *, episodes: int = 50, image_every: int = 2, resolution: int = 128,
+                       cameras: tuple[str, ...] = ("agentview", "wrist"), max_steps: int | None = None,
+                       worlds: int | None = None, seed: int = 0, keep_failed: bool = False,
+                       show_progress: bool = True) -> ShardWriter:
+    """Expert demos of `specs` ("SUITE" or "SUITE:TASKS", e.g. "libero_object:0-3") kept in memory:
+    `DemoSet([writer])` reads them. Same episodes as `train.py demos` with the same settings."""
+    from mjx_tasks.suites import get_suite, parse_tasks
+
+    gpu = any(d.platform == "gpu" for d in jax.devices())
+    writer = ShardWriter(None, cameras, resolution, image_every,
+                         config={"specs": list(specs), "episodes": episodes, "image_every": image_every,
+                                 "resolution": resolution, "max_steps": max_steps, "seed": seed})
+    for spec in specs:
+        suite, _, sel = spec.partition(":")
+        generate(suite, parse_tasks(sel or None, get_suite(suite)), episodes, writer,
+                 worlds=worlds or (500 if gpu else 2), max_steps=max_steps, seed=seed,
+                 keep_failed=keep_failed, show_progress=show_progress)
+    writer.flush()
+    _report(writer)
+    return writer
+
+
 def _report(writer: ShardWriter, stream=sys.stderr) -> None:
     tot_a = sum(c["attempted"] for c in writer.counts.values())
     tot_k = sum(c["kept"] for c in writer.counts.values())
     for k, c in writer.counts.items():
         print(f"  {k:24s} kept {c['kept']:4d} / {c['attempted']:4d}", file=stream)
-    print(f"[demos] kept {tot_k} / {tot_a} episodes in {len(writer.shards)} shard(s) -> {writer.out}", file=stream)
+    print(f"[demos] kept {tot_k} / {tot_a} episodes in {len(writer.shards)} shard(s) -> {writer.out or 'memory'}",
+          file=stream)
 
 
 def main(argv: list[str] | None = None) -> dict:

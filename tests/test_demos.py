@@ -59,6 +59,32 @@ def test_roundtrip_identical(tmp_path):
     assert both.get(np.array([len(ds)]), 1)["task"][0] == 2 + eps2[0].task
 
 
+def test_in_memory_writer_reads_as_the_disk_one(tmp_path):
+    """ShardWriter(None, ...) (train.py's on-the-fly expert: sources) gives the DemoSet a disk writer
+    gives for the same episodes, alone and mixed with a directory."""
+    rng = np.random.default_rng(3)
+    disk = demos.ShardWriter(tmp_path / "d", ("agentview", "wrist"), 16, 2, shard_episodes=2)
+    mem = demos.ShardWriter(None, ("agentview", "wrist"), 16, 2, shard_episodes=2)
+    for w in (disk, mem):
+        w.task_index("libero_spatial", 3, "pick up the bowl")
+    eps = [_episode(rng, 0, int(rng.integers(3, 12)), 16, 2) for _ in range(5)]
+    for w in (disk, mem):
+        for e in eps:
+            w.add(e, keep=True)
+        w.add(_episode(rng, 0, 4, 16, 2), keep=False)
+    with pytest.raises(demos.DemoError, match="flush"):
+        demos.DemoSet([mem])
+    disk.flush(), mem.flush()
+    assert mem.out is None and len(mem.memory) == 3 and [x.name for x in tmp_path.iterdir()] == ["d"]
+    a, b = demos.DemoSet(tmp_path / "d"), demos.DemoSet([mem])
+    assert len(a) == len(b) and a.counts == b.counts and a.instructions == b.instructions
+    idx = np.arange(len(a))[::-1]
+    for k, v in a.get(idx, 8).items():
+        np.testing.assert_array_equal(v, b.get(idx, 8)[k])
+    both = demos.DemoSet([tmp_path / "d", mem])
+    assert len(both) == 2 * len(a) and both.get(np.array([len(a)]), 8)["task"][0] == 1   # second task table
+
+
 def test_missing_shard_fails_clearly(tmp_path):
     _write(tmp_path)
     shutil.rmtree(tmp_path / "d" / "shard_00001")

@@ -1,0 +1,48 @@
+"""The learned-policy route of bench/train_session.sh at tiny scale on CPU, as the GPU runs it:
+train.py with on-the-fly expert demos (generated in the training process, never on disk), then
+eval.py on the final checkpoint, then the train.jsonl / policy_success.jsonl records."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _lines(path: Path) -> list[dict]:
+    return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+
+
+def test_tiny_route_trains_on_the_fly_and_evaluates(tmp_path):
+    results, work = tmp_path / "results", tmp_path / "work"
+    env = {**os.environ, "RESULTS": str(results), "WORK": str(work), "SCALE": "tiny", "BATCH": "2",
+           "TRAIN_MINUTES": "10", "SESSION_MINUTES": "", "DATA": "expert:libero_spatial:0",
+           "TRAIN_FLAGS": "--steps 4 --log-every 1 --demo-episodes 2 --demo-resolution 32 --demo-max-steps 6 "
+                          "--demo-keep-failed",
+           "EVAL_EPISODES": "1", "EVAL_FLAGS": "--tasks 0 --max-steps 8", "EXPECT_EPISODES": "1",
+           "EFFVLA_COMMIT": "route-test"}
+    r = subprocess.run(["bash", "bench/train_session.sh", "train:effvla", "eval:effvla:libero_spatial"], cwd=REPO,
+                       env=env, capture_output=True, text=True, timeout=1500)
+    assert r.returncode == 0, (r.stdout + r.stderr)[-4000:]
+    assert not (work / "demos").exists() or not any((work / "demos").iterdir())      # nothing written
+
+    (tr,) = _lines(results / "train.jsonl")
+    assert (tr["substrate"], tr["scale"], tr["batch"], tr["steps"]) == ("effvla", "tiny", 2, 4)
+    assert tr["samples_per_s"] > 0 and math.isfinite(tr["final_loss"]) and tr["git_commit"] == "route-test"
+    assert "--data expert:libero_spatial:0" in tr["command"] and tr["device"] and tr["date"]
+    log = _lines(results / "train_log_effvla_tiny.jsonl")
+    steps = [x["step"] for x in log]          # (the --minutes calibration steps are not logged)
+    assert steps == sorted(set(steps)) and steps[-1] == 4 and all(math.isfinite(x["loss"]) for x in log)
+
+    (ps,) = _lines(results / "policy_success.jsonl")
+    assert (ps["substrate"], ps["scale"], ps["suite"], ps["episodes"]) == ("effvla", "tiny", "libero_spatial", 1)
+    assert 0.0 <= ps["success_rate"] <= 1.0 and ps["train_steps"] == 4 and ps["data"] == "expert:libero_spatial:0"
+    assert ps["git_commit"] == "route-test" and ps["command"].startswith("python eval.py --policy ckpt:")
+    assert ps["train_minutes"] > 0
+
+    meta = json.loads((work / "runs" / "effvla_tiny" / "final" / "config.json").read_text())["meta"]
+    assert meta["demo_counts"] == {"libero_spatial/0": {"attempted": 2, "kept": 2}}
+    assert meta["obs"]["demo_image_size"] == 32
