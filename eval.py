@@ -112,6 +112,14 @@ def resolve_grid(a: argparse.Namespace, gpu: bool) -> dict:
     smoke = not gpu and not explicit and a.grid == "libero-plus"
     if a.suites and a.suite:
         raise ValueError("give --suites or --suite, not both")
+    for flag, v in (("--suites", a.suites), ("--suite", a.suite)):
+        if v is not None and not v.strip(", "):
+            raise ValueError(f"{flag} is empty; name one or more of {', '.join(EVAL_SUITES)} (or libero_90)")
+    for flag, v in (("--max-worlds", a.max_worlds), ("--worlds", a.worlds), ("--devices", a.devices)):
+        if v is not None and v < 1:
+            raise ValueError(f"{flag} must be >= 1, got {v}")
+    if a.replan is not None and a.replan < 1:
+        raise ValueError(f"--replan must be >= 1 (actions executed per chunk), got {a.replan}")
     suites = grid.parse_suites(a.suites or a.suite or ("libero_spatial" if smoke else ",".join(EVAL_SUITES)))
     legacy = (a.suite is not None or a.episodes is not None or a.tasks is not None) and a.axes is None
     if a.axes is not None:
@@ -177,6 +185,9 @@ def policy_factory(name: str, obs_format: str | None, replan: int | None, seed: 
     if name in BASIC_POLICIES:
         if obs_format is not None:
             raise ValueError(f"--obs-format applies to image policies, not {name!r}")
+        chunk = 1 if name == "expert" else {"zero": rollout.zero_policy, "random": rollout.random_policy}[name]().chunk
+        if replan is not None and not 1 <= replan <= chunk:
+            raise ValueError(f"--replan {replan}: the {name} policy's chunk is {chunk} action(s)")
 
         def basic(env):
             if name == "expert":
@@ -199,9 +210,7 @@ def policy_factory(name: str, obs_format: str | None, replan: int | None, seed: 
         if kind == "ckpt":
             from effvla_jax import checkpoint
 
-            if not Path(rest).exists():
-                raise ValueError(f"checkpoint {rest!r} does not exist")
-            params, cfg, _ = checkpoint.load(rest)
+            params, cfg, _ = checkpoint.load(resolve_checkpoint(rest))
         else:
             params, cfg = sim_policy.random_init(kind, rest, seed)
         fmt = fmt_lib.parse(obs_format or "effvla", size=None if obs_format else cfg.vision.image_size)
@@ -213,6 +222,27 @@ def policy_factory(name: str, obs_format: str | None, replan: int | None, seed: 
     obj = external_policy.load(name)
     spec = external_policy.external_policy(obj, fmt, name=name, replan=replan)
     return (lambda env: spec), fmt
+
+
+def resolve_checkpoint(path: str) -> Path:
+    """A checkpoint directory as given, or a train.py run directory's final/ (else its newest
+    ckpt/step_*), saying on stderr which one it took."""
+    from effvla_jax import checkpoint
+
+    p = Path(path)
+    if not p.exists():
+        raise ValueError(f"checkpoint {path!r} does not exist")
+    if checkpoint.is_checkpoint(p):
+        return p
+    latest = p / "ckpt" / "LATEST"
+    for cand, what in ((p / "final", "the run's final checkpoint"),
+                       (p / "ckpt" / latest.read_text().strip() if latest.is_file() else None,
+                        "the run's newest step checkpoint (no final/ yet)")):
+        if cand is not None and checkpoint.is_checkpoint(cand):
+            print(f"[eval] ckpt:{path} is a run directory: using {cand} ({what})", file=sys.stderr)
+            return cand
+    raise ValueError(f"{path} is neither a checkpoint (config.json + params.safetensors) nor a train.py run "
+                     "directory with final/ or ckpt/LATEST")
 
 
 def _with_replan(spec, replan: int):

@@ -117,11 +117,31 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--stop-at", type=int, default=None, help=argparse.SUPPRESS)   # tests: die after this step
     a = p.parse_args(argv)
+
+    def bad(msg: str):
+        raise SystemExit(f"train.py: {msg}")
     if a.batch < 1 or a.accum < 1 or a.batch % a.accum:
-        p.error(f"--batch {a.batch} must be a positive multiple of --accum {a.accum}")
+        bad(f"--batch {a.batch} must be a positive multiple of --accum {a.accum}")
     n = jax.local_device_count()
     if (a.batch // a.accum) % n:
-        p.error(f"micro-batch {a.batch // a.accum} must be divisible by the {n} local devices")
+        bad(f"micro-batch {a.batch // a.accum} must be divisible by the {n} local devices")
+    for flag, v, lo in (("--steps", a.steps, 1), ("--ckpt-every", a.ckpt_every, 1), ("--log-every", a.log_every, 1),
+                        ("--keep", a.keep, 1), ("--demo-episodes", a.demo_episodes, 1),
+                        ("--demo-image-every", a.demo_image_every, 1), ("--demo-resolution", a.demo_resolution, 8),
+                        ("--warmup", a.warmup, 0), ("--eval-every", a.eval_every, 1),
+                        ("--eval-episodes", a.eval_episodes, 1)):
+        if v is not None and v < lo:
+            bad(f"{flag} must be >= {lo}, got {v}")
+    for flag, v in (("--minutes", a.minutes), ("--session-minutes", a.session_minutes), ("--lr", a.lr)):
+        if v is not None and not v > 0:
+            bad(f"{flag} must be > 0, got {v}")
+    if a.demo_episodes > 50:
+        bad(f"--demo-episodes {a.demo_episodes}: LIBERO has 50 fixed init states per task")
+    if not a.resume:
+        try:
+            scales.parse_scale(a.scale)
+        except ValueError as e:
+            bad(f"--scale {a.scale!r}: {e}")
     a.command = "python train.py " + " ".join(argv)
     return a
 
@@ -140,9 +160,23 @@ def load_demos(spec: str | None, a: argparse.Namespace):
     if not spec:
         raise SystemExit("train.py: --data DIR[,DIR...] or expert:SUITE[:TASKS] is required "
                          "(make demos with `python train.py demos`)")
-    items = [d for d in spec.split(",") if d]
+    from mjx_tasks.suites import get_suite, parse_tasks
+
+    items = [d.strip() for d in spec.split(",") if d.strip()]
+    if not items:
+        raise SystemExit(f"train.py: --data {spec!r} names no demo directory or expert: source")
     expert = [d.split(":", 1)[1] for d in items if d.startswith("expert:")]
     sources: list = [d for d in items if not d.startswith("expert:")]
+    for e in expert:            # names checked before any simulator is built
+        suite, _, sel = e.partition(":")
+        try:
+            parse_tasks(sel or None, get_suite(suite))
+        except ValueError as err:
+            raise SystemExit(f"train.py: --data expert:{e}: {err}") from None
+    for d in sources:
+        if not Path(d).is_dir():
+            raise SystemExit(f"train.py: --data {d}: no such demo directory (make one with `python train.py demos`, "
+                             "or use expert:SUITE to generate the demos in memory)")
     if expert:
         t0 = time.perf_counter()
         sources.append(demos.generate_in_memory(
@@ -150,7 +184,10 @@ def load_demos(spec: str | None, a: argparse.Namespace):
             max_steps=a.demo_max_steps, seed=a.seed, keep_failed=a.demo_keep_failed, show_progress=not a.quiet))
         print(f"[train] expert demos of {expert} generated in memory in {time.perf_counter() - t0:.0f} s",
               file=sys.stderr)
-    return demos.DemoSet(sources)
+    try:
+        return demos.DemoSet(sources)
+    except demos.DemoError as e:
+        raise SystemExit(f"train.py: {e}") from None
 
 
 def fit_fast(cfg: policy.PolicyConfig, data, norm: ActionNorm, seed: int, n: int = 8192) -> policy.PolicyConfig:

@@ -476,9 +476,27 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--keep-failed", action="store_true", help="keep failed episodes too (debugging)")
     p.add_argument("--quiet", action="store_true")
     a = p.parse_args(argv)
+    suites = [s.strip() for s in a.suites.split(",") if s.strip()]
+
+    def bad(msg: str):
+        raise SystemExit(f"train.py demos: {msg}")
+    if not suites:
+        bad(f"--suites {a.suites!r} names no suite")
+    for s in suites:                       # names and task lists checked before any simulator is built
+        try:
+            parse_tasks(a.tasks, get_suite(s))
+        except ValueError as e:
+            bad(str(e))
+    if not 1 <= a.episodes <= 50:
+        bad(f"--episodes must be in 1..50 (LIBERO's fixed init states per task), got {a.episodes}")
+    for flag, v, lo in (("--worlds", a.worlds, 1), ("--resolution", a.resolution, 8), ("--image-every", a.image_every, 1),
+                        ("--shard-episodes", a.shard_episodes, 1), ("--max-steps", a.max_steps, 1)):
+        if v is not None and v < lo:
+            bad(f"{flag} must be >= {lo}, got {v}")
+    if (Path(a.out) / "index.json").exists():
+        bad(f"{a.out} already holds a demo set (index.json); choose another --out")
     gpu = any(d.platform == "gpu" for d in jax.devices())
     worlds = a.worlds or (500 if gpu else 2)
-    suites = [s for s in a.suites.split(",") if s]
     cams = tuple(c for c in a.cameras.split(",") if c)
     writer = ShardWriter(a.out, cams, a.resolution, a.image_every, a.shard_episodes,
                          config={k: v for k, v in vars(a).items()})

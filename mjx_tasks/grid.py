@@ -141,14 +141,15 @@ class ResultStore:
         return self.root / "cells.jsonl"
 
     def open(self, config: dict) -> None:
-        """Start or resume: a directory written by a different config is refused (results would mix)."""
+        """Start or resume: a directory holding finished cells of a different config is refused (results
+        would mix); one whose run ended before any cell finished is taken over."""
         self.root.mkdir(parents=True, exist_ok=True)
         config = json.loads(json.dumps(config))   # as it will read back (tuples -> lists)
         self.config = config
         p = self.root / "config.json"
         if p.exists():
             old, new = json.loads(p.read_text()).get("result_config", {}), config.get("result_config", {})
-            if old != new:
+            if old != new and self.finished():
                 diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
                 raise SystemExit(f"{self.root} holds results of a different configuration (differs in: "
                                  f"{', '.join(diff)}); pass another --name, or delete the directory")

@@ -68,7 +68,10 @@ def parse_levels(text: str | Sequence[int]) -> list[int]:
         out = [int(x) for x in text]
     if not out:
         raise ValueError("no perturbation level given")
-    return list(dict.fromkeys(base.check_level(x) for x in out))
+    try:
+        return list(dict.fromkeys(base.check_level(x) for x in out))
+    except ValueError as e:
+        raise ValueError(f"bad levels {text!r}: {e}") from None
 
 
 def axis_object(name: str, mode: str | None = None) -> Any:

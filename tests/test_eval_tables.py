@@ -109,6 +109,14 @@ def test_result_store_resume_ignores_torn_line_and_refuses_other_config(tmp_path
         grid.ResultStore(tmp_path / "run").open({"result_config": {"seed": 1, "policy": "zero"}})
 
 
+def test_result_store_takes_over_a_run_that_finished_no_cell(tmp_path):
+    """A run that failed before its first cell does not block its name for another configuration."""
+    grid.ResultStore(tmp_path / "run").open({"result_config": {"replan": 0}})
+    store = grid.ResultStore(tmp_path / "run")
+    store.open({"result_config": {"replan": None}})
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["result_config"] == {"replan": None}
+
+
 def test_obs_format_parsing_and_orientation():
     import jax.numpy as jnp
 

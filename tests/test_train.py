@@ -22,7 +22,6 @@ from effvla_jax import checkpoint, optim, policy, scales  # noqa: E402
 from effvla_jax import train_data as TD  # noqa: E402
 from effvla_jax import train_step as TS  # noqa: E402
 from effvla_jax.weights import CheckpointError  # noqa: E402
-from mjx_tasks import demos  # noqa: E402
 from test_demos import _write  # noqa: E402
 
 
@@ -174,13 +173,13 @@ def test_bad_data_fails_clearly(demo_dir, tmp_path):
     broken = tmp_path / "broken"
     shutil.copytree(demo_dir, broken)
     shutil.rmtree(broken / "shard_00002")
-    with pytest.raises(demos.DemoError, match="shard_00002.*missing"):
+    with pytest.raises(SystemExit, match="train.py: .*shard_00002.*missing"):
         _run(broken, tmp_path / "r1")
     shutil.rmtree(broken)
     shutil.copytree(demo_dir, broken)
     f = broken / "shard_00000" / "agentview.npy"
     np.save(f, np.load(f)[..., :1])                                  # 1 channel instead of 3
-    with pytest.raises(demos.DemoError, match="agentview images"):
+    with pytest.raises(SystemExit, match="train.py: .*agentview images"):
         _run(broken, tmp_path / "r2")
     with pytest.raises(SystemExit, match="--data"):
         train.main(["--scale", "tiny", "--out", str(tmp_path / "r3")])

@@ -1,0 +1,76 @@
+"""Bad command-line input ends in one line naming the bad value, before any simulator or compile."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import eval as eval_cli  # noqa: E402
+import train  # noqa: E402
+
+
+def _one_line(fn, argv, match):
+    with pytest.raises(SystemExit) as e:
+        fn(argv)
+    msg = str(e.value.code)
+    assert "\n" not in msg and msg.split(":")[0] in ("train.py", "train.py demos", "eval.py"), msg
+    assert match in msg, msg
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["--data", "/nonexistent/demos"], "/nonexistent/demos: no such demo directory"),
+    (["--data", ","], "names no demo directory"),
+    (["--data", "expert:libero_nope"], "unknown suite 'libero_nope'"),
+    (["--data", "expert:libero_spatial:12"], "task index 12 out of range"),
+    (["--data", "x", "--scale", "q/q/q"], "--scale 'q/q/q'"),
+    (["--data", "x", "--steps", "0"], "--steps must be >= 1, got 0"),
+    (["--data", "x", "--minutes", "0"], "--minutes must be > 0"),
+    (["--data", "x", "--batch", "6", "--accum", "4"], "--batch 6 must be a positive multiple of --accum 4"),
+    (["--data", "expert:libero_spatial", "--demo-episodes", "51"], "50 fixed init states"),
+    (["demos", "--suites", "nope", "--out", "unused"], "unknown suite 'nope'"),
+    (["demos", "--suites", "", "--out", "unused"], "names no suite"),
+    (["demos", "--suites", "libero_spatial", "--episodes", "0", "--out", "unused"], "--episodes must be in 1..50"),
+    (["demos", "--suites", "libero_spatial", "--tasks", "3-x", "--out", "unused"], "bad task list '3-x'"),
+])
+def test_train_bad_input(argv, match, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    _one_line(train.main, argv, match)
+    assert not (tmp_path / "unused").exists()
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["--grid", "libero", "--replan", "0"], "--replan must be >= 1"),
+    (["--grid", "libero", "--suites", "libero_spatial", "--replan", "2"], "the expert policy's chunk is 1"),
+    (["--grid", "libero", "--suites", ""], "--suites is empty"),
+    (["--grid", "libero", "--suite", " "], "--suite is empty"),
+    (["--grid", "libero", "--suites", "libero_spatial", "--max-worlds", "0"], "--max-worlds must be >= 1, got 0"),
+    (["--suites", "libero_spatial", "--axes", "camera", "--levels", "1-9"], "bad levels '1-9'"),
+])
+def test_eval_bad_input(argv, match, tmp_path):
+    _one_line(eval_cli.main, argv + ["--runs-dir", str(tmp_path / "runs")], match)
+    assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").rglob("cells.jsonl"))
+
+
+def test_ckpt_policy_accepts_a_run_directory(tmp_path, capsys):
+    import jax
+
+    from effvla_jax import checkpoint, policy, scales
+
+    cfg = scales.make_config("effvla", "tiny")
+    params = policy.create(jax.random.PRNGKey(0), cfg)
+    run = tmp_path / "run"
+    checkpoint.save(run / "ckpt" / "step_0000005", params, cfg, {"step": 5})
+    (run / "ckpt" / "LATEST").write_text("step_0000005")
+    assert eval_cli.resolve_checkpoint(str(run)) == run / "ckpt" / "step_0000005"
+    assert "no final/ yet" in capsys.readouterr().err
+    checkpoint.save(run / "final", params, cfg, {"step": 9})
+    assert eval_cli.resolve_checkpoint(str(run)) == run / "final"
+    assert eval_cli.resolve_checkpoint(str(run / "final")) == run / "final"
+    factory, fmt = eval_cli.policy_factory(f"ckpt:{run}", None, None, 0)
+    assert factory(None).chunk == cfg.chunk and fmt.size == cfg.vision.image_size
+    (tmp_path / "empty").mkdir()
+    _one_line(eval_cli.main, ["--policy", f"ckpt:{tmp_path / 'empty'}", "--grid", "libero", "--suites",
+                              "libero_spatial", "--runs-dir", str(tmp_path / "runs")], "neither a checkpoint")
