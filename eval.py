@@ -109,7 +109,7 @@ def resolve_grid(a: argparse.Namespace, gpu: bool) -> dict:
     from perturbations import cells as pcells
 
     explicit = any(x is not None for x in (a.suites, a.suite, a.axes, a.tasks, a.episodes, a.episodes_per_cell))
-    smoke = not gpu and not explicit and a.grid == "libero-plus"
+    smoke = not gpu and not explicit and a.grid in ("libero-plus", "libero")
     if a.suites and a.suite:
         raise ValueError("give --suites or --suite, not both")
     for flag, v in (("--suites", a.suites), ("--suite", a.suite)):
@@ -311,7 +311,12 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
                               prefetch=not a.no_prefetch)
     extra = {"policy": a.policy, "seed": a.seed, "config_hash": grid.config_hash(result_config),
              "device": config["device"], "git_commit": config["git_commit"], "date": config["date"]}
-    out = engine.run(cfg, factory, store, extra, runtimes)
+    try:
+        out = engine.run(cfg, factory, store, extra, runtimes)
+    except KeyboardInterrupt:
+        n = len(store.finished())
+        raise SystemExit(f"\neval.py: interrupted; {n} cell(s) saved in {store.root}; run the same command "
+                         "to resume") from None
     if rr is not None:
         rr.flush()
     records, stats = out["records"], out["stats"]

@@ -398,10 +398,10 @@ def train(a: argparse.Namespace) -> dict:
                 t_last, n_last = now, 0
                 if not np.isfinite(mv["loss"]):
                     raise FloatingPointError(f"loss is {mv['loss']} at step {step}")
-            if bar:
-                bar.update(1, postfix=f"loss {last_m.get('loss', float('nan')):.4f} "
-                                      f"gn {last_m.get('grad_norm', float('nan')):.3f} lr {last_m.get('lr', 0):.2e}"
-                                      + (f" mfu {last_m['mfu']:.3f}" if last_m.get("mfu") else ""))
+            if bar:                                   # no loss shown until the first logged step
+                bar.update(1, postfix=(f"loss {last_m['loss']:.4f} gn {last_m['grad_norm']:.3f} lr {last_m['lr']:.2e}"
+                                       + (f" mfu {last_m['mfu']:.3f}" if last_m.get("mfu") else ""))
+                           if "loss" in last_m else None)
             if step % a.ckpt_every == 0 and step < total:
                 run.save(step, params, cfg, {**meta_base, "step": step, "total_steps": total,
                                              "train_seconds": seconds()}, opt_state, a.keep)

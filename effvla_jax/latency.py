@@ -291,6 +291,8 @@ def format_table(results: list[dict]) -> str:
     lines = [head, "-" * len(head)]
     for r in results:
         impl = r["impl"] + (f"/{r['layout']}" if r.get("layout", "unfused") != "unfused" else "")
+        if r.get("prefix_outputs"):                  # the two prefix rows: KV cache out vs a scalar out
+            impl += f" ->{r['prefix_outputs']}"
         lines.append(f"{r['substrate']:<12} {r['scale']:<8} {r['dtype']:<9} {impl:<14} "
                      f"{r['mean_ms']:>9.2f} {r['std_ms']:>8.2f} {r['params'] / 1e6:>8.1f}M "
                      f"{r.get('compile_s', float('nan')):>9.1f}")

@@ -161,6 +161,7 @@ class ShardWriter:
             self.shards.append(entry)
             return
         tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{name}-", dir=self.out))
+        os.chmod(tmp, 0o777 & ~_umask())       # mkdtemp makes 0700; a shard is as readable as a plain mkdir
         try:
             for k, v in tensors.items():
                 np.save(tmp / f"{k}.npy", np.ascontiguousarray(v))
@@ -185,6 +186,12 @@ class ShardWriter:
         tmp = self.out / "index.json.tmp"
         tmp.write_text(json.dumps(self.index(), indent=1))
         tmp.replace(self.out / "index.json")
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 # ----------------------------------------------------------------------------- reading

@@ -25,10 +25,10 @@ class Progress:
         frac = min(1.0, self.n / self.total)
         elapsed = now - self.t0
         rate = self.n / elapsed if elapsed > 0 else 0.0
-        eta = (self.total - self.n) / rate if rate > 0 else float("nan")
+        eta = f"{(self.total - self.n) / rate:.0f}s" if rate > 0 else "?"
         bar = "#" * int(24 * frac) + "-" * (24 - int(24 * frac))
         msg = (f"\r{self.desc} [{bar}] {self.n}/{self.total} {self.unit} {elapsed:.0f}s"
-               f" eta {eta:.0f}s {rate:.2f} {self.unit}/s {self.postfix}")
+               f" eta {eta} {rate:.2f} {self.unit}/s {self.postfix}")
         self.stream.write(msg)
         self.stream.flush()
 

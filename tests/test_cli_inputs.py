@@ -74,3 +74,43 @@ def test_ckpt_policy_accepts_a_run_directory(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     _one_line(eval_cli.main, ["--policy", f"ckpt:{tmp_path / 'empty'}", "--grid", "libero", "--suites",
                               "libero_spatial", "--runs-dir", str(tmp_path / "runs")], "neither a checkpoint")
+
+
+def test_ctrl_c_says_what_was_saved(tmp_path, monkeypatch):
+    from mjx_tasks import engine
+
+    def interrupted(cfg, factory, store, extra, runtimes):
+        store.append({"cell": "libero_spatial/none/0", "successes": 1})
+        raise KeyboardInterrupt
+    monkeypatch.setattr(engine, "run", interrupted)
+    argv = ["--grid", "libero", "--suites", "libero_spatial", "--tasks", "0", "--episodes", "1",
+                        "--runs-dir", str(tmp_path), "--name", "r"]
+    with pytest.raises(SystemExit) as e:
+        eval_cli.main(argv)
+    assert str(e.value.code).strip() == (f"eval.py: interrupted; 1 cell(s) saved in {tmp_path / 'r'}; "
+                                         "run the same command to resume")
+
+
+def test_grid_libero_shrinks_on_cpu_like_the_default_grid():
+    for argv in ([], ["--grid", "libero"]):
+        g = eval_cli.resolve_grid(eval_cli.parse_args(argv), gpu=False)
+        assert g["smoke"] and g["suites"] == ["libero_spatial"] and g["max_steps"] == 16
+    g = eval_cli.resolve_grid(eval_cli.parse_args(["--grid", "libero"]), gpu=True)
+    assert not g["smoke"] and len(g["suites"]) == 4 and g["max_steps"] is None
+
+
+def test_shards_are_readable_beyond_their_owner(tmp_path):
+    import numpy as np
+
+    from mjx_tasks import demos
+
+    old = __import__("os").umask(0o022)
+    try:
+        w = demos.ShardWriter(tmp_path / "d", ("agentview",), 8, 1)
+        t = w.task_index("libero_spatial", 0, "x")
+        w.add(demos.Episode(t, 0, True, np.zeros((2, 8), np.float32), np.zeros((2, 7), np.float32),
+                            {"agentview": np.zeros((2, 8, 8, 3), np.uint8)}), keep=True)
+        w.flush()
+    finally:
+        __import__("os").umask(old)
+    assert (tmp_path / "d" / "shard_00000").stat().st_mode & 0o777 == 0o755

@@ -126,3 +126,10 @@ def test_cli_layouts_time_one_set_of_weights(tmp_path):
     assert recs[0]["params"] == recs[1]["params"] and recs[0]["flops"] == pytest.approx(recs[1]["flops"], rel=0.05)
     with pytest.raises(SystemExit, match="unknown layout"):
         latency.main(["--substrate", "effvla", "--scale", "tiny", "--layouts", "fused,bogus"])
+
+
+def test_prefix_rows_are_labelled_by_their_output():
+    rows = [{"substrate": "prefix", "scale": "l/l/l", "dtype": "bfloat16", "impl": "jax", "mean_ms": 1.0,
+             "std_ms": 0.1, "params": 1e6, "prefix_outputs": o} for o in ("kv", "scalar")]
+    lines = latency.format_table(rows).splitlines()[2:]
+    assert "->kv" in lines[0] and "->scalar" in lines[1] and lines[0] != lines[1]
