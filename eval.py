@@ -99,6 +99,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                    help="build and compile each batch only when it is due (default: the next batch compiles on a "
                         "worker thread while the current one runs; same results)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.add_argument("--verbose", action="store_true", help="also Warp's kernel-module load messages")
     return p.parse_args(argv)
 
 
@@ -270,6 +271,10 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
 
         return fidelity.main(argv[1:])
     a = parse_args(argv)
+    if a.verbose:
+        import mjx_tasks
+
+        mjx_tasks.set_warp_logging(True)
     t_start = time.perf_counter()
     gpu = _on_gpu()
     try:

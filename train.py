@@ -115,6 +115,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--record", default=None,
                    help="at the end, append this run's throughput (median samples/s, MFU) as one JSON line here")
     p.add_argument("--quiet", action="store_true")
+    p.add_argument("--verbose", action="store_true", help="also Warp's kernel-module load messages (expert: data)")
     p.add_argument("--stop-at", type=int, default=None, help=argparse.SUPPRESS)   # tests: die after this step
     a = p.parse_args(argv)
 
@@ -143,6 +144,10 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         except ValueError as e:
             bad(f"--scale {a.scale!r}: {e}")
     a.command = "python train.py " + " ".join(argv)
+    if a.verbose:
+        import mjx_tasks
+
+        mjx_tasks.set_warp_logging(True)
     return a
 
 

@@ -1,7 +1,16 @@
 """LIBERO suites as batched MJX-warp environments."""
-try:  # Warp logs every kernel-module load to stdout; keep command-line output readable.
-    import warp as _warp
+import os as _os
 
-    _warp.config.quiet = True
-except ImportError:  # the export / CPU-reference parts work without warp
-    pass
+
+def set_warp_logging(verbose: bool) -> None:
+    """Warp's banner and per-module load lines (INFO) on or off; warnings and errors stay."""
+    try:
+        import warp
+    except ImportError:  # the export / CPU-reference parts work without warp
+        return
+    warp.config.log_level = warp.LOG_INFO if verbose else warp.LOG_WARNING
+
+
+# Off by default so that command-line output stays readable; `--verbose` (eval.py, train.py) or
+# EFFVLA_WARP_VERBOSE=1 turns them on.
+set_warp_logging(bool(_os.environ.get("EFFVLA_WARP_VERBOSE")))

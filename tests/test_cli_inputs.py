@@ -114,3 +114,15 @@ def test_shards_are_readable_beyond_their_owner(tmp_path):
     finally:
         __import__("os").umask(old)
     assert (tmp_path / "d" / "shard_00000").stat().st_mode & 0o777 == 0o755
+
+
+def test_warp_module_messages_only_when_verbose(monkeypatch):
+    import warp
+
+    import mjx_tasks
+
+    assert warp.config.log_level == warp.LOG_WARNING            # set on import of mjx_tasks
+    monkeypatch.setattr(warp.config, "log_level", warp.config.log_level)
+    mjx_tasks.set_warp_logging(True)
+    assert warp.config.log_level == warp.LOG_INFO
+    assert eval_cli.parse_args(["--verbose"]).verbose and not eval_cli.parse_args([]).verbose

@@ -27,6 +27,7 @@ def test_tiny_route_trains_on_the_fly_and_evaluates(tmp_path):
     r = subprocess.run(["bash", "bench/train_session.sh", "train:effvla", "eval:effvla:libero_spatial"], cwd=REPO,
                        env=env, capture_output=True, text=True, timeout=1500)
     assert r.returncode == 0, (r.stdout + r.stderr)[-4000:]
+    assert "load on device" not in r.stdout + r.stderr             # Warp's module messages: --verbose only
     assert not (work / "demos").exists() or not any((work / "demos").iterdir())      # nothing written
 
     (tr,) = _lines(results / "train.jsonl")
