@@ -141,3 +141,22 @@ def test_generate_short_mjx(tmp_path):
     # The stored proprio of the first step is the reset observation's (eef near the nominal pose).
     assert 0.0 < b["proprio"][0, 2] < 1.5
     assert ds.instructions[0] == ds.tasks[0]["instruction"] and ds.tasks[0]["task"] == 0
+
+
+def test_demo_frames_are_what_the_eval_adapter_feeds(spatial_reset, spatial_benv):
+    """The demo writer's images and proprio of a state equal what the evaluation adapter
+    (effvla_jax.sim_policy through obs_format 'effvla' at the model's 128 px) builds from it:
+    same orientation, size, camera order and proprio layout, bit for bit."""
+    import jax.numpy as jnp
+
+    from mjx_tasks import obs_format
+
+    state = spatial_reset
+    cams = spatial_benv.render_config.cameras
+    stored = np.asarray(jnp.stack([state.obs[c] for c in cams], axis=1))      # as make_block_fn stores them
+    fmt = obs_format.parse("effvla", size=128)
+    fed = obs_format.apply(fmt, dict(state.obs))
+    assert tuple(cams) == fmt.cameras == ("agentview", "wrist")
+    np.testing.assert_array_equal(stored, np.asarray(fed["images"]))
+    np.testing.assert_array_equal(np.asarray(demos.proprio_vector(state.obs)), np.asarray(fed["proprio"]))
+    assert stored.std() > 5                                                  # rendered, not blank
