@@ -74,7 +74,11 @@ def test_numpy_policy_through_the_host_callback():
     assert seen["instruction"] == ["a", "b"]
     np.testing.assert_array_equal(seen["images"][:, 0], np.asarray(env["agentview"])[:, :, ::-1])  # rot180 of raw
     np.testing.assert_allclose(seen["proprio"][:, :3], np.asarray(env["eef_pos"]))
-    bad = external_policy.external_policy(lambda o: np.zeros((2, 5, 7)), fmt, name="bad")
+    # A wrong shape is caught by the probe call when the spec is built, before anything compiles ...
+    with pytest.raises(ValueError, match=r"returned actions of shape \(2, 5, 7\), expected \(1, 1, 7\)"):
+        external_policy.external_policy(lambda o: np.zeros((2, 5, 7)), fmt, name="bad")
+    # ... and one that is right for one world only, at the first batched call.
+    bad = external_policy.external_policy(lambda o: np.zeros((1, 1, 7)), fmt, name="bad")
     with pytest.raises(Exception, match="expected"):
         jax.jit(lambda o: bad.fn(None, o, jax.random.PRNGKey(0)))(obs).block_until_ready()
     with pytest.raises(ValueError, match="package.module:callable"):
