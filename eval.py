@@ -225,6 +225,15 @@ def policy_factory(name: str, obs_format: str | None, replan: int | None, seed: 
     return (lambda env: spec), fmt
 
 
+def run_line(stats: dict, n_cells: int) -> str:
+    """What this invocation did, for the summary line."""
+    if stats.get("env_steps", 0) == 0 and stats.get("cells_skipped", 0) >= n_cells:
+        return f"all {n_cells} cell(s) were already done by an earlier run of this command; nothing ran"
+    rate = stats["env_steps"] / stats["rollout_s"] if stats.get("rollout_s") else 0.0
+    return (f"{stats['env_steps']} env steps in {stats['rollout_s']:.1f} s of rollouts ({rate:.3g}/s) "
+            f"+ {stats['compile_s']:.1f} s compile")
+
+
 def resolve_checkpoint(path: str) -> Path:
     """A checkpoint directory as given, or a train.py run directory's final/ (else its newest
     ckpt/step_*), saying on stderr which one it took."""
@@ -347,8 +356,7 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
     if a.out:
         _write_json(Path(a.out), summary)
     print(f"{pooled.successes}/{pooled.episodes} = {100 * pooled.rate:.1f} ± {100 * pooled.se:.1f} %  "
-          f"({stats['rollout_s']:.1f} s rollouts + {stats['compile_s']:.1f} s compile, "
-          f"{summary['env_steps_per_s'] or 0:.0f} env steps/s); results in {store.root}")
+          f"({run_line(stats, len(records))}); results in {store.root}")
     if a.record:
         append_records(Path(a.record), records, summary, g["max_steps"])
     if a.bench_record:

@@ -126,3 +126,10 @@ def test_warp_module_messages_only_when_verbose(monkeypatch):
     mjx_tasks.set_warp_logging(True)
     assert warp.config.log_level == warp.LOG_INFO
     assert eval_cli.parse_args(["--verbose"]).verbose and not eval_cli.parse_args([]).verbose
+
+
+def test_summary_line_says_what_happened():
+    assert eval_cli.run_line({"env_steps": 0, "cells_skipped": 4, "rollout_s": 0.0, "compile_s": 0.0}, 4) == \
+        "all 4 cell(s) were already done by an earlier run of this command; nothing ran"
+    line = eval_cli.run_line({"env_steps": 32, "cells_skipped": 0, "rollout_s": 16.0, "compile_s": 3.25}, 2)
+    assert line == "32 env steps in 16.0 s of rollouts (2/s) + 3.2 s compile"
