@@ -225,6 +225,24 @@ def policy_factory(name: str, obs_format: str | None, replan: int | None, seed: 
     return (lambda env: spec), fmt
 
 
+def default_run_name(g: dict, policy: str, seed: int) -> str:
+    """runs/<name> of a grid: its kind, suites and (perturbed) axes and levels, the policy and seed, so
+    that two different grids never meet in one directory and the same command finds its own again."""
+    from mjx_tasks import grid
+
+    kind = "smoke" if g["smoke"] else ("libero" if g["axes"] == [grid.NONE_AXIS] else "plus")
+    suites = "_".join(s.removeprefix("libero_") for s in g["suites"])
+    parts = [kind, suites]
+    if kind == "plus":
+        axes = [x for x in g["axes"] if x != grid.NONE_AXIS]
+        parts.append("all" if set(axes) == set(grid.PLUS_AXES) else "_".join(axes))
+        if g["levels"] != [1, 2, 3, 4, 5]:
+            parts.append("L" + "".join(map(str, g["levels"])))
+    if g["tasks"] is not None:
+        parts.append("t" + "_".join(map(str, g["tasks"])))
+    return _label("-".join(parts + [policy, f"s{seed}"]))
+
+
 def run_line(stats: dict, n_cells: int) -> str:
     """What this invocation did, for the summary line."""
     if stats.get("env_steps", 0) == 0 and stats.get("cells_skipped", 0) >= n_cells:
@@ -302,8 +320,7 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
     from mjx_tasks import engine, grid, tables
     from mjx_tasks.paths import git_commit
 
-    grid_label = "smoke" if g["smoke"] else ("libero" if g["axes"] == [grid.NONE_AXIS] else "grid")
-    name = a.name or _label(f"{grid_label}-{a.policy}-s{a.seed}")
+    name = a.name or default_run_name(g, a.policy, a.seed)
     store = grid.ResultStore(Path(a.runs_dir) / name)
     result_config = {"cells": [grid.cell_dict(c) for c in g["cells"]], "policy": a.policy, "seed": a.seed,
                      "max_steps": g["max_steps"], "modes": g["modes"], "replan": a.replan,

@@ -133,3 +133,15 @@ def test_summary_line_says_what_happened():
         "all 4 cell(s) were already done by an earlier run of this command; nothing ran"
     line = eval_cli.run_line({"env_steps": 32, "cells_skipped": 0, "rollout_s": 16.0, "compile_s": 3.25}, 2)
     assert line == "32 env steps in 16.0 s of rollouts (2/s) + 3.2 s compile"
+
+
+def test_default_run_name_names_the_grid():
+    def name(argv, gpu=True):
+        return eval_cli.default_run_name(eval_cli.resolve_grid(eval_cli.parse_args(argv), gpu), "expert", 0)
+    assert name([]) == "plus-spatial_object_goal_10-all-expert-s0"
+    assert name(["--grid", "libero"]) == "libero-spatial_object_goal_10-expert-s0"
+    assert name(["--suites", "libero_goal", "--axes", "camera,noise", "--levels", "1,3"]) == \
+        "plus-goal-camera_noise-L13-expert-s0"
+    assert name(["--suite", "libero_10", "--tasks", "0,2", "--episodes", "5"]) == "libero-10-t0_2-expert-s0"
+    assert name([], gpu=False) == "smoke-spatial-t0_1-expert-s0"
+    assert name(["--suites", "libero_spatial"]) != name(["--suites", "libero_goal"])
