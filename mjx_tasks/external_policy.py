@@ -5,8 +5,8 @@ rollout, through a host callback: `--policy package.module:attr`.
     __call__(obs: dict) -> actions, numpy [N, chunk, 7] (or [N, 7] for chunk 1), in [-1, 1]
     chunk: int = 1            (optional attribute: actions per call)
     reset(instructions)       (optional: called before every batch of episodes, with the N instructions)
-It is called once on a blank one-world observation when the spec is built, so that a wrong output shape
-is reported in one line before the rollout compiles.
+It is called once on a blank one-world observation (instruction "probe", no reset) when the spec is built,
+so that a wrong output shape is reported in one line before the rollout compiles.
 obs = {"images": uint8 [N, n_cam, S, S, 3], "proprio": float32 [N, P] (see mjx_tasks.obs_format),
        "instruction": list of N str} in the `--obs-format` conventions. The callback costs a device-host
 round trip per query (slower than a JAX policy, but it runs any existing LIBERO policy); it runs on one
@@ -84,7 +84,7 @@ def _probe(host: _Host, fmt: obs_format.ObsFormat) -> None:
     obs = {"images": np.zeros((1, len(fmt.cameras), fmt.size, fmt.size, 3), np.uint8)}
     if fmt.proprio_dim:
         obs["proprio"] = np.zeros((1, fmt.proprio_dim), np.float32)
-    host.encode(["probe"])
+    host.instructions = ["probe"]           # set directly: the policy's reset() is for real batches only
     try:
         host(obs, np.zeros(1, np.int32))
     finally:

@@ -116,7 +116,8 @@ def test_numpy_callback_policy_video_and_rerun(tmp_path):
                          "--obs-format", "rot180-32-eef8", "--video", "1", "--rerun", str(rrd), "--quiet",
                          "--runs-dir", str(tmp_path), "--name", "np"])
     assert out["episodes"] == 2
-    calls = POLICY.calls
+    probe, calls = POLICY.calls[0], POLICY.calls[1:]
+    assert probe["instruction"] == ["probe"] and probe["images"].shape == (1, 2, 32, 32, 3)   # the shape check
     assert len(calls) == 3                                        # 6 steps / chunk 2
     c0 = calls[0]
     assert c0["images"].shape == (2, 2, 32, 32, 3) and c0["images"].dtype == np.uint8
