@@ -165,19 +165,15 @@ def load_demos(spec: str | None, a: argparse.Namespace):
     if not spec:
         raise SystemExit("train.py: --data DIR[,DIR...] or expert:SUITE[:TASKS] is required "
                          "(make demos with `python train.py demos`)")
-    from mjx_tasks.suites import get_suite, parse_tasks
-
     items = [d.strip() for d in spec.split(",") if d.strip()]
     if not items:
         raise SystemExit(f"train.py: --data {spec!r} names no demo directory or expert: source")
     expert = [d.split(":", 1)[1] for d in items if d.startswith("expert:")]
     sources: list = [d for d in items if not d.startswith("expert:")]
-    for e in expert:            # names checked before any simulator is built
-        suite, _, sel = e.partition(":")
-        try:
-            parse_tasks(sel or None, get_suite(suite))
-        except ValueError as err:
-            raise SystemExit(f"train.py: --data expert:{e}: {err}") from None
+    try:                        # names checked before any simulator is built
+        jobs = demos.parse_specs(expert)
+    except ValueError as err:
+        raise SystemExit(f"train.py: --data expert:{err}") from None
     for d in sources:
         if not Path(d).is_dir():
             raise SystemExit(f"train.py: --data {d}: no such demo directory (make one with `python train.py demos`, "
@@ -185,7 +181,7 @@ def load_demos(spec: str | None, a: argparse.Namespace):
     if expert:
         t0 = time.perf_counter()
         sources.append(demos.generate_in_memory(
-            expert, episodes=a.demo_episodes, image_every=a.demo_image_every, resolution=a.demo_resolution,
+            jobs, episodes=a.demo_episodes, image_every=a.demo_image_every, resolution=a.demo_resolution,
             max_steps=a.demo_max_steps, seed=a.seed, keep_failed=a.demo_keep_failed, show_progress=not a.quiet))
         print(f"[train] expert demos of {expert} generated in memory in {time.perf_counter() - t0:.0f} s",
               file=sys.stderr)
@@ -438,9 +434,10 @@ def throughput_record(a: argparse.Namespace, cfg, log_path: Path, start_step: in
     def median(key: str) -> float | None:
         v = [r[key] for r in steady if isinstance(r.get(key), (int, float))]
         return float(np.median(v)) if v else None
+    step_s = median("step_time_s")
     return {"kind": "train_run", "substrate": a.substrate, "scale": cfg.scale, "stage": a.stage,
             "batch": a.batch, "accum": a.accum, "samples_per_s": median("samples_per_s"), "mfu": median("mfu"),
-            "tflops": median("tflops"), "step_ms": (median("step_time_s") or 0.0) * 1e3,
+            "tflops": median("tflops"), "step_ms": step_s * 1e3 if step_s is not None else None,
             "steps": meta["step"], "train_minutes": meta["train_minutes"],
             "final_loss": lines[-1]["loss"] if lines else None, "params_m": n_params / 1e6,
             "compute_dtype": cfg.compute_dtype, "device": jax.devices()[0].device_kind,

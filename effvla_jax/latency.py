@@ -262,6 +262,10 @@ def parse_layouts(args: argparse.Namespace) -> list[str]:
 
 
 def git_commit() -> str:
+    """The checkout's commit: $EFFVLA_COMMIT where set (a copy of the tree without .git, e.g. the GPU
+    machine's; as mjx_tasks.paths.git_commit), else git's, else "unknown"."""
+    if os.environ.get("EFFVLA_COMMIT"):
+        return os.environ["EFFVLA_COMMIT"]
     try:
         return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
                               cwd=os.path.dirname(os.path.abspath(__file__))).stdout.strip()

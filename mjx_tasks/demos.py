@@ -431,23 +431,37 @@ def generate(suite: str, tasks: list[int], episodes: int, writer: ShardWriter, *
         del env, benv
 
 
-def generate_in_memory(specs: list[str], *, episodes: int = 50, image_every: int = 2, resolution: int = 128,
-                       cameras: tuple[str, ...] = ("agentview", "wrist"), max_steps: int | None = None,
-                       worlds: int | None = None, seed: int = 0, keep_failed: bool = False,
-                       show_progress: bool = True) -> ShardWriter:
-    """Expert demos of `specs` ("SUITE" or "SUITE:TASKS", e.g. "libero_object:0-3") kept in memory:
-    `DemoSet([writer])` reads them. Same episodes as `train.py demos` with the same settings."""
+def parse_specs(specs: list[str]) -> list[tuple[str, list[int]]]:
+    """["SUITE" or "SUITE:TASKS", ...] -> [(suite, task indices), ...]; ValueError names a bad one."""
     from mjx_tasks.suites import get_suite, parse_tasks
 
-    gpu = any(d.platform == "gpu" for d in jax.devices())
-    writer = ShardWriter(None, cameras, resolution, image_every,
-                         config={"specs": list(specs), "episodes": episodes, "image_every": image_every,
-                                 "resolution": resolution, "max_steps": max_steps, "seed": seed})
+    jobs = []
     for spec in specs:
         suite, _, sel = spec.partition(":")
-        generate(suite, parse_tasks(sel or None, get_suite(suite)), episodes, writer,
-                 worlds=worlds or (500 if gpu else 2), max_steps=max_steps, seed=seed,
-                 keep_failed=keep_failed, show_progress=show_progress)
+        try:
+            jobs.append((suite, parse_tasks(sel or None, get_suite(suite))))
+        except ValueError as e:
+            raise ValueError(f"{spec}: {e}") from None
+    return jobs
+
+
+def default_worlds() -> int:
+    """Worlds per demo batch: a suite's 500 episodes at once on a GPU, 2 on CPU."""
+    return 500 if any(d.platform == "gpu" for d in jax.devices()) else 2
+
+
+def generate_in_memory(jobs: list[tuple[str, list[int]]], *, episodes: int = 50, image_every: int = 2,
+                       resolution: int = 128, cameras: tuple[str, ...] = ("agentview", "wrist"),
+                       max_steps: int | None = None, worlds: int | None = None, seed: int = 0,
+                       keep_failed: bool = False, show_progress: bool = True) -> ShardWriter:
+    """Expert demos of (suite, tasks) jobs (`parse_specs`) kept in memory: `DemoSet([writer])` reads
+    them. Same episodes as `train.py demos` with the same settings."""
+    writer = ShardWriter(None, cameras, resolution, image_every,
+                         config={"jobs": [[s, t] for s, t in jobs], "episodes": episodes, "image_every": image_every,
+                                 "resolution": resolution, "max_steps": max_steps, "seed": seed})
+    for suite, tasks in jobs:
+        generate(suite, tasks, episodes, writer, worlds=worlds or default_worlds(), max_steps=max_steps,
+                 seed=seed, keep_failed=keep_failed, show_progress=show_progress)
     writer.flush()
     _report(writer)
     return writer
@@ -489,11 +503,10 @@ def main(argv: list[str] | None = None) -> dict:
         raise SystemExit(f"train.py demos: {msg}")
     if not suites:
         bad(f"--suites {a.suites!r} names no suite")
-    for s in suites:                       # names and task lists checked before any simulator is built
-        try:
-            parse_tasks(a.tasks, get_suite(s))
-        except ValueError as e:
-            bad(str(e))
+    try:                                   # names and task lists checked before any simulator is built
+        jobs = [(s, parse_tasks(a.tasks, get_suite(s))) for s in suites]
+    except ValueError as e:
+        bad(str(e))
     if not 1 <= a.episodes <= 50:
         bad(f"--episodes must be in 1..50 (LIBERO's fixed init states per task), got {a.episodes}")
     for flag, v, lo in (("--worlds", a.worlds, 1), ("--resolution", a.resolution, 8), ("--image-every", a.image_every, 1),
@@ -502,14 +515,13 @@ def main(argv: list[str] | None = None) -> dict:
             bad(f"{flag} must be >= {lo}, got {v}")
     if (Path(a.out) / "index.json").exists():
         bad(f"{a.out} already holds a demo set (index.json); choose another --out")
-    gpu = any(d.platform == "gpu" for d in jax.devices())
-    worlds = a.worlds or (500 if gpu else 2)
+    worlds = a.worlds or default_worlds()
     cams = tuple(c for c in a.cameras.split(",") if c)
     writer = ShardWriter(a.out, cams, a.resolution, a.image_every, a.shard_episodes,
                          config={k: v for k, v in vars(a).items()})
     t0 = time.time()
-    for s in suites:
-        generate(s, parse_tasks(a.tasks, get_suite(s)), a.episodes, writer, worlds=worlds,
+    for s, tasks in jobs:
+        generate(s, tasks, a.episodes, writer, worlds=worlds,
                  max_steps=a.max_steps, seed=a.seed, keep_failed=a.keep_failed, show_progress=not a.quiet)
         writer.flush()
     writer.flush()
