@@ -4,7 +4,7 @@
     python eval.py --grid libero                          # plain LIBERO: 4 suites x 10 tasks x 50 init states
     python eval.py --policy expert --suite libero_10 --episodes 50      # one suite, unperturbed, 50 per task
     python eval.py --policy effvla:sim --suites libero_spatial --axes camera,noise --levels 1,3,5
-    python eval.py --policy ckpt:runs/train/ckpt --video 1 --rerun runs/x.rrd
+    python eval.py --policy ckpt:runs/effvla_sim --video 1 --rerun runs/x.rrd   # a train.py run (its final/)
     python eval.py --policy mypkg.policy:MyPolicy --obs-format libero  # any numpy policy (host callback)
     python eval.py latency --substrate effvla --scale l/l/l --dtype bf16
     python eval.py fidelity --suite libero_spatial --task 0
