@@ -8,7 +8,7 @@
 # so it outlives the call; `poll` waits up to POLL_S (540) seconds for it, prints the log's tail and copies
 # the records to $OUT each time, so a machine lost mid-chain still leaves what finished.
 # The environment of `start` (DATA, SESSION_MINUTES, EVAL_TIME_BUDGET, ...) goes to train_session.sh;
-# EFFVLA_COMMIT should name the commit that travelled.
+# EFFVLA_COMMIT should name the commit that travelled (with TREE, the archived one).
 set -uo pipefail
 R=/tmp/results
 POLL_S=${POLL_S:-540}
@@ -27,7 +27,14 @@ case "${1:-}" in
     shift
     # NO_PAYLOAD=1: the packages are already importable (the CPU rehearsal of this script).
     [ -n "${NO_PAYLOAD:-}" ] || { cp .device/3/* /tmp/payload/ && bash .device/3/install.sh; } || exit 1
-    rm -rf /tmp/repo && cp -r "$PWD" /tmp/repo && mkdir -p "$R" || exit 1
+    # TREE=.carry/tree.tar.xz (git archive of a commit): run exactly that commit, not the working tree that
+    # travelled (which may hold someone's uncommitted edits); the packs still come from this tree's .carry.
+    rm -rf /tmp/repo && mkdir -p /tmp/repo "$R" || exit 1
+    if [ -n "${TREE:-}" ]; then
+      tar -xJf "$TREE" -C /tmp/repo && cp -r .carry /tmp/repo/ || exit 1
+    else
+      cp -r "$PWD/." /tmp/repo || exit 1
+    fi
     cd /tmp/repo
     export PYTHONPATH=/tmp/site:/tmp/repo RESULTS=$R
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null
