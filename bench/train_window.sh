@@ -3,6 +3,7 @@
 #   call 1-2: the payload parts of ../shared/device/README.md (staged in /tmp/payload)
 #   call 3:   bash bench/train_window.sh start PART...   (carry .device/3 and .carry; returns after POLL_S)
 #   then:     bash bench/train_window.sh poll            (again within the machine's idle release, until "chain done")
+# Packs staged by earlier calls in /tmp/carry are unpacked too, so a lean call 3 need not carry them.
 # `start` installs the payload, copies the tree to /tmp/repo (later calls re-sync the working tree under a
 # running job), unpacks the scene packs and runs `bench/train_session.sh PART...` in its own process session,
 # so it outlives the call; `poll` waits up to POLL_S (540) seconds for it, prints the log's tail and copies
@@ -31,7 +32,7 @@ case "${1:-}" in
     # travelled (which may hold someone's uncommitted edits); the packs still come from this tree's .carry.
     rm -rf /tmp/repo && mkdir -p /tmp/repo "$R" || exit 1
     if [ -n "${TREE:-}" ]; then
-      tar -xJf "$TREE" -C /tmp/repo && cp -r .carry /tmp/repo/ || exit 1
+      tar -xJf "$TREE" -C /tmp/repo && { [ ! -d .carry ] || cp -r .carry /tmp/repo/; } || exit 1
     else
       cp -r "$PWD/." /tmp/repo || exit 1
     fi
