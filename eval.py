@@ -17,7 +17,7 @@ Observation conventions: --obs-format (mjx_tasks/obs_format.py: orientation, siz
 Results go to runs/<name>/ (default name from grid, policy and seed): config.json, cells.jsonl (one line
 per finished cell; re-running the same command resumes and skips finished cells), tables.md (per suite
 and per axis, pooled, binomial SE), table_*.csv, table_axis.png, summary.json, videos/.
-On a CPU-only machine the defaults shrink to a smoke run (libero_spatial tasks 0,1 x 1 episode, 16 steps,
+On a CPU-only machine the defaults shrink to a smoke run (libero_spatial tasks 0,1 x 1 full episode,
 2 worlds); pass grid flags to change it.
 """
 from __future__ import annotations
@@ -170,7 +170,7 @@ def resolve_grid(a: argparse.Namespace, gpu: bool) -> dict:
         modes["init"] = a.init_mode
     if modes:
         pcells.env_requirements([x for x in axes if x != grid.NONE_AXIS], modes)   # validates names and modes
-    max_steps = a.max_steps if a.max_steps is not None else (16 if smoke else None)
+    max_steps = a.max_steps   # None: the suite's horizon (the CPU smoke run too: full episodes, ~1.5 min)
     if max_steps is not None and max_steps < 1:
         raise ValueError("--max-steps must be >= 1")
     cells = grid.make_cells(suites, axes, levels, per_cell, tasks)
@@ -310,8 +310,9 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
     except (ValueError, KeyError, FileNotFoundError) as e:
         raise SystemExit(f"eval.py: {e}") from None
     if g["smoke"]:
-        print("[eval] no GPU: running a smoke-sized batch (libero_spatial tasks 0,1 x 1 episode, 16 steps, 2 worlds); "
-              "pass --suites/--axes/--tasks/--episodes/--max-steps to change it", file=sys.stderr)
+        print("[eval] no GPU: this is the CPU smoke run (libero_spatial tasks 0,1 x 1 full episode, 2 worlds, "
+              "~1.5 min); on a GPU the same command runs the LIBERO-Plus grid (4 suites x 7 axes x 5 levels x 70 "
+              "episodes). Pass --suites/--axes/--tasks/--episodes/--max-steps to choose the grid.", file=sys.stderr)
     for flag, v in (("--video", a.video), ("--render-size", a.render_size or 8)):
         if v < 0 or (flag == "--render-size" and v < 8):
             raise SystemExit(f"eval.py: bad {flag} {v}")

@@ -94,7 +94,7 @@ def test_ctrl_c_says_what_was_saved(tmp_path, monkeypatch):
 def test_grid_libero_shrinks_on_cpu_like_the_default_grid():
     for argv in ([], ["--grid", "libero"]):
         g = eval_cli.resolve_grid(eval_cli.parse_args(argv), gpu=False)
-        assert g["smoke"] and g["suites"] == ["libero_spatial"] and g["max_steps"] == 16
+        assert g["smoke"] and g["suites"] == ["libero_spatial"] and g["max_steps"] is None   # full episodes
     g = eval_cli.resolve_grid(eval_cli.parse_args(["--grid", "libero"]), gpu=True)
     assert not g["smoke"] and len(g["suites"]) == 4 and g["max_steps"] is None
 
