@@ -18,9 +18,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from effvla_jax import vector_pack
-
-from effvla_jax.weights import CheckpointError, load_checkpoint, read_config, take
+from effvla_jax import nn, vector_pack
+from effvla_jax.weights import (CheckpointError, check_unexpected, load_checkpoint, matched_prefix,
+                                read_config, take)
 
 ATTN_IMPLS = ("xla", "cudnn")
 
@@ -44,6 +44,7 @@ class LanguageConfig:
     attn_impl: str = "xla"
     # Run the layer stack as one lax.scan (params stacked inside jit; stored layout stays a list).
     scan_layers: bool = False
+    hidden_act: str = "silu"   # HF config name of the gated MLP's activation (effvla_jax.nn)
 
     def __post_init__(self) -> None:
         for name in ("vocab_size", "hidden_size", "intermediate_size", "num_layers", "num_heads",
@@ -61,6 +62,7 @@ class LanguageConfig:
         if self.attn_impl not in ATTN_IMPLS:
             raise ValueError(f"LanguageConfig.attn_impl must be one of {ATTN_IMPLS}, "
                              f"got {self.attn_impl!r}")
+        nn.check_activation(self.hidden_act, "LanguageConfig.hidden_act")
 
 
 # ----------------------------------------------------------------------------- init
@@ -250,7 +252,7 @@ def decoder_layer(layer: Params, cfg: LanguageConfig, x: jax.Array, positions: j
         gate, up = jnp.split(linear(m["gate_up_proj"], h), 2, axis=-1)
     else:
         gate, up = linear(m["gate_proj"], h), linear(m["up_proj"], h)
-    x = x + linear(m["down_proj"], jax.nn.silu(gate) * up)
+    x = x + linear(m["down_proj"], nn.activation(cfg.hidden_act)(gate) * up)
     return x, (k, v)
 
 
@@ -400,22 +402,33 @@ def config_from_hf(config: dict) -> LanguageConfig:
             rope_theta=float(rope_theta),
             rms_eps=float(c.get("rms_norm_eps", 1e-6)),
             tie_embeddings=bool(c.get("tie_word_embeddings", config.get("tie_word_embeddings", True))),
+            hidden_act=str(c.get("hidden_act", "silu")),
         )
     except KeyError as e:
         raise ValueError(f"language.config_from_hf: config lacks {e.args[0]!r}") from None
 
 
 _PREFIXES = ("model.", "", "model.language_model.", "language_model.model.", "language_model.")
+# The LM inside a VLM checkpoint (prefix -> the part that is the LM's): the rest of the file is the
+# VLM's other parts, not ours to check.
+_VLM_SCOPES = {"model.language_model.": "model.language_model.", "language_model.model.": "language_model.",
+               "language_model.": "language_model."}
+# Known to be skipped: RoPE frequency buffers that older transformers saved (we recompute them).
+_SKIPPED = ("*rotary_emb.inv_freq",)
+_HEADS = ("lm_head.weight", "language_model.lm_head.weight")
 
 
-def params_from_hf(flat: dict[str, np.ndarray], cfg: LanguageConfig) -> Params:
-    """Param tree from a flat HF state dict (numpy); CheckpointError names any missing/bad key."""
+def params_from_hf(flat: dict[str, np.ndarray], cfg: LanguageConfig, *, strict: bool = True) -> Params:
+    """Param tree from a flat HF state dict (numpy); CheckpointError names any missing/bad key, and
+    (with `strict`) any tensor of the LM the config does not use, e.g. layers beyond num_layers;
+    `strict=False` warns instead. A tied config skips a stored lm_head, as HF ties it."""
 
     E, H, K, D, F, V = (cfg.hidden_size, cfg.num_heads, cfg.num_kv_heads, cfg.head_dim,
                         cfg.intermediate_size, cfg.vocab_size)
+    used: set[str] = set()
 
     def t(key: str, shape: tuple[int, ...], transpose: bool = False) -> np.ndarray:
-        return take(flat, key, shape, transpose=transpose, prefixes=_PREFIXES)
+        return take(flat, key, shape, transpose=transpose, prefixes=_PREFIXES, used=used)
 
     def lin(name: str, n_in: int, n_out: int, bias: bool) -> Params:
         p = {"kernel": t(f"{name}.weight", (n_in, n_out), transpose=True)}
@@ -449,14 +462,18 @@ def params_from_hf(flat: dict[str, np.ndarray], cfg: LanguageConfig) -> Params:
     if not cfg.tie_embeddings:
         try:
             params["lm_head"] = {"weight": take(flat, "lm_head.weight", (V, E),
-                                                prefixes=("", "language_model."))}
+                                                prefixes=("", "language_model."), used=used)}
         except CheckpointError as e:
             raise CheckpointError(f"tie_word_embeddings is false but the untied head failed: {e}") from None
+    prefix = matched_prefix(flat, "embed_tokens.weight", _PREFIXES) or ""
+    skip = _SKIPPED + (_HEADS if cfg.tie_embeddings else ())
+    check_unexpected(flat, used, scope=_VLM_SCOPES.get(prefix, ""), skip=skip, strict=strict,
+                     what="language checkpoint")
     return params
 
 
-def load_hf(path: str) -> tuple[LanguageConfig, Params]:
-    """Config + params from an HF Qwen2 checkpoint directory."""
+def load_hf(path: str, *, strict: bool = True) -> tuple[LanguageConfig, Params]:
+    """Config + params from an HF Qwen2 checkpoint directory (`strict`: see params_from_hf)."""
 
     cfg = config_from_hf(read_config(path))
-    return cfg, params_from_hf(load_checkpoint(path), cfg)
+    return cfg, params_from_hf(load_checkpoint(path), cfg, strict=strict)

@@ -24,9 +24,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from effvla_jax import vector_pack
+from effvla_jax import nn, vector_pack
 from effvla_jax.language import ATTN_IMPLS, attention_core, concat_linears
-from effvla_jax.weights import load_checkpoint, read_config, take
+from effvla_jax.weights import check_unexpected, load_checkpoint, matched_prefix, read_config, take
 
 Params = dict[str, Any]
 
@@ -45,6 +45,7 @@ class VisionConfig:
     num_patches: int = 256      # naflex: size of the learned position table (a square grid)
     use_head: bool = True
     attn_impl: str = "xla"
+    hidden_act: str = "gelu_pytorch_tanh"   # HF config name of the MLP activation (effvla_jax.nn)
 
     def __post_init__(self) -> None:
         for name in ("hidden_size", "intermediate_size", "num_layers", "num_heads", "patch_size",
@@ -58,18 +59,25 @@ class VisionConfig:
         if self.naflex:
             if math.isqrt(self.num_patches) ** 2 != self.num_patches:
                 raise ValueError(f"VisionConfig: naflex num_patches must be a square, got {self.num_patches}")
-        elif self.image_size % self.patch_size:
-            raise ValueError(f"VisionConfig: image_size ({self.image_size}) must be a multiple of "
+        elif self.image_size < self.patch_size:
+            # A remainder is fine (cropped, as HF's stride-P conv drops it); no whole patch is not.
+            raise ValueError(f"VisionConfig: image_size ({self.image_size}) is smaller than "
                              f"patch_size ({self.patch_size})")
+        nn.check_activation(self.hidden_act, "VisionConfig.hidden_act")
         if self.attn_impl not in ATTN_IMPLS:
             raise ValueError(f"VisionConfig.attn_impl must be one of {ATTN_IMPLS}, got {self.attn_impl!r}")
 
     @property
+    def grid_size(self) -> int:
+        """Patches per side at fixed resolution: floor(image/patch), the leftover pixels dropped."""
+        return self.image_size // self.patch_size
+
+    @property
     def position_table_size(self) -> int:
-        """Rows of the learned position table: num_patches (naflex) or (image/patch)^2."""
+        """Rows of the learned position table: num_patches (naflex) or grid_size^2."""
         if self.naflex:
             return self.num_patches
-        return (self.image_size // self.patch_size) ** 2
+        return self.grid_size ** 2
 
     @property
     def patch_dim(self) -> int:
@@ -145,9 +153,8 @@ def _linear(p: Params, x: jax.Array) -> jax.Array:
     return x @ p["kernel"] + p["bias"]
 
 
-def _mlp(p: Params, x: jax.Array) -> jax.Array:
-    # gelu_pytorch_tanh == the tanh approximation
-    return _linear(p["fc2"], jax.nn.gelu(_linear(p["fc1"], x), approximate=True))
+def _mlp(p: Params, cfg: VisionConfig, x: jax.Array) -> jax.Array:
+    return _linear(p["fc2"], nn.activation(cfg.hidden_act)(_linear(p["fc1"], x)))
 
 
 def _encoder_layer(layer: Params, cfg: VisionConfig, x: jax.Array, mask: jax.Array) -> jax.Array:
@@ -166,7 +173,7 @@ def _encoder_layer(layer: Params, cfg: VisionConfig, x: jax.Array, mask: jax.Arr
     o = attention_core(q, k, v, mask, cfg.attn_impl).reshape(B, N, E)
     x = x + _linear(a["out_proj"], o)
     h = layer_norm(layer["layer_norm2"], x, cfg.layer_norm_eps)
-    return x + _mlp(layer["mlp"], h)
+    return x + _mlp(layer["mlp"], cfg, h)
 
 
 def _map_head(p: Params, cfg: VisionConfig, x: jax.Array, key_valid: jax.Array) -> jax.Array:
@@ -183,7 +190,7 @@ def _map_head(p: Params, cfg: VisionConfig, x: jax.Array, key_valid: jax.Array) 
     v = (x @ wv + bv).reshape(B, N, H, D)
     o = attention_core(q, k, v, key_valid[:, None, :], cfg.attn_impl).reshape(B, 1, E)
     h = _linear(a["out_proj"], o)
-    h = h + _mlp(p["mlp"], layer_norm(p["layernorm"], h, cfg.layer_norm_eps))
+    h = h + _mlp(p["mlp"], cfg, layer_norm(p["layernorm"], h, cfg.layer_norm_eps))
     return h[:, 0]
 
 
@@ -243,10 +250,18 @@ def patchify(images: jax.Array, patch_size: int) -> jax.Array:
     return x.reshape(B, (Hh // P) * (Ww // P), P * P * C)
 
 
+def crop_to_patches(images: jax.Array, patch_size: int) -> jax.Array:
+    """[B, H, W, C] -> [B, floor(H/P)*P, floor(W/P)*P, C]: the right and bottom pixels that fill
+    no whole patch dropped, as HF's Conv2d(stride=kernel=P, no padding) ignores them."""
+    P = patch_size
+    return images[:, :images.shape[1] // P * P, :images.shape[2] // P * P]
+
+
 def apply(params: Params, cfg: VisionConfig, pixel_values: jax.Array
           ) -> tuple[jax.Array, jax.Array | None]:
-    """Fixed-resolution SigLIP: pixel_values [B, H, W, C] in [-1, 1] ->
-    (last_hidden [B, N, E] after post_layernorm, pooled [B, E] or None)."""
+    """Fixed-resolution SigLIP: pixel_values [B, S, S, C] in [-1, 1] ->
+    (last_hidden [B, N, E] after post_layernorm, pooled [B, E] or None), N = (S // P)^2; an image
+    size that is not a multiple of the patch size loses its last S % P rows and columns."""
     if cfg.naflex:
         raise ValueError("vision.apply: config is naflex; use apply_naflex (or patchify first)")
     S, C = cfg.image_size, cfg.num_channels
@@ -257,7 +272,8 @@ def apply(params: Params, cfg: VisionConfig, pixel_values: jax.Array
                         "(normalise uint8 images as x / 127.5 - 1 first)")
     emb = params["embeddings"]
     dtype = emb["patch_embedding"]["kernel"].dtype
-    patches = patchify(pixel_values.astype(dtype), cfg.patch_size)
+    pixels = crop_to_patches(pixel_values.astype(dtype), cfg.patch_size)
+    patches = patchify(pixels, cfg.patch_size)
     x = _linear(emb["patch_embedding"], patches) + emb["position_embedding"]["weight"][None]
     return _encode(params, cfg, x, jnp.ones(x.shape[:2], bool))
 
@@ -366,22 +382,30 @@ def config_from_hf(config: dict) -> VisionConfig:
             naflex=naflex,
             num_patches=int(c.get("num_patches", 256)),
             use_head=bool(c.get("vision_use_head", True)),
+            hidden_act=str(c.get("hidden_act", "gelu_pytorch_tanh")),
         )
     except KeyError as e:
         raise ValueError(f"vision.config_from_hf: config lacks {e.args[0]!r}") from None
 
 
 _PREFIXES = ("vision_model.", "", "model.vision_model.", "vision_tower.vision_model.")
+# The tower inside a VLM checkpoint: the rest of the file is the VLM's other parts, not ours to check.
+_VLM_PREFIXES = ("model.vision_model.", "vision_tower.vision_model.")
+# A full SiglipModel checkpoint also holds the text tower and the contrastive logit scale / bias.
+_SIGLIP_TEXT_SIDE = ("text_model.*", "logit_scale", "logit_bias")
 
 
-def params_from_hf(flat: dict[str, np.ndarray], cfg: VisionConfig) -> Params:
+def params_from_hf(flat: dict[str, np.ndarray], cfg: VisionConfig, *, strict: bool = True) -> Params:
     """Param tree from a flat HF state dict; keys with or without the 'vision_model.' prefix.
-    CheckpointError names any missing or mis-shaped key."""
+    CheckpointError names any missing or mis-shaped key, and (with `strict`) any tensor of the
+    vision tower the config does not use, e.g. layers beyond num_layers; `strict=False` warns
+    instead. A SiglipModel's text side, and the MAP head when use_head is False, are skipped."""
 
     E, F, C, P = cfg.hidden_size, cfg.intermediate_size, cfg.num_channels, cfg.patch_size
+    used: set[str] = set()
 
     def t(key: str, shape: tuple[int, ...], transpose: bool = False) -> np.ndarray:
-        return take(flat, key, shape, transpose=transpose, prefixes=_PREFIXES)
+        return take(flat, key, shape, transpose=transpose, prefixes=_PREFIXES, used=used)
 
     def lin(name: str, n_in: int, n_out: int) -> Params:
         return {"kernel": t(name + ".weight", (n_in, n_out), transpose=True),
@@ -427,11 +451,16 @@ def params_from_hf(flat: dict[str, np.ndarray], cfg: VisionConfig) -> Params:
             "layernorm": ln("head.layernorm"),
             "mlp": {"fc1": lin("head.mlp.fc1", E, F), "fc2": lin("head.mlp.fc2", F, E)},
         }
+    prefix = matched_prefix(flat, "embeddings.patch_embedding.weight", _PREFIXES) or ""
+    skip = _SIGLIP_TEXT_SIDE + (() if cfg.use_head else (prefix + "head.*",))
+    check_unexpected(flat, used, scope=prefix if prefix in _VLM_PREFIXES else "", skip=skip,
+                     strict=strict, what="vision checkpoint")
     return params
 
 
-def load_hf(path: str) -> tuple[VisionConfig, Params]:
-    """Config + params from an HF SigLIP / SigLIP2 vision checkpoint directory."""
+def load_hf(path: str, *, strict: bool = True) -> tuple[VisionConfig, Params]:
+    """Config + params from an HF SigLIP / SigLIP2 vision checkpoint directory (`strict`: see
+    params_from_hf)."""
 
     cfg = config_from_hf(read_config(path))
-    return cfg, params_from_hf(load_checkpoint(path), cfg)
+    return cfg, params_from_hf(load_checkpoint(path), cfg, strict=strict)

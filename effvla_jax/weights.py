@@ -9,9 +9,11 @@ multi-GB checkpoint costs nothing until a tensor is actually read.
 from __future__ import annotations
 
 import difflib
+import fnmatch
 import json
 import os
 import tempfile
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +28,8 @@ __all__ = [
     "load_checkpoint",
     "read_config",
     "take",
+    "matched_prefix",
+    "check_unexpected",
     "flatten",
     "unflatten",
 ]
@@ -301,13 +305,16 @@ def read_config(path: str | os.PathLike) -> dict:
 
 
 def take(flat: dict[str, np.ndarray], key: str, shape: tuple[int, ...], *, transpose: bool = False,
-         prefixes: tuple[str, ...] = ("",)) -> np.ndarray:
+         prefixes: tuple[str, ...] = ("",), used: set[str] | None = None) -> np.ndarray:
     """The first of `prefix + key` present in `flat`, axes reversed if `transpose` (HF Linear
-    [out, in] -> our [in, out]), checked against `shape` after the transpose."""
+    [out, in] -> our [in, out]), checked against `shape` after the transpose. The full name read
+    is added to `used` (for `check_unexpected`)."""
     source = getattr(flat, "path", None)
     for prefix in prefixes:
         full = prefix + key
         if full in flat:
+            if used is not None:
+                used.add(full)
             arr = flat[full]
             stored = tuple(arr.shape)
             if transpose:
@@ -325,6 +332,38 @@ def take(flat: dict[str, np.ndarray], key: str, shape: tuple[int, ...], *, trans
     raise CheckpointError(
         f"missing tensor {key!r}{f' in {source}' if source else ''} (tried {tried})"
         f"{f'; similar keys: {near}' if near else ''}")
+
+
+def matched_prefix(flat: dict[str, np.ndarray], key: str, prefixes: tuple[str, ...]) -> str | None:
+    """The prefix under which `take` finds `key` (the first of `prefixes` that holds it), or None."""
+    return next((p for p in prefixes if p + key in flat), None)
+
+
+_SHOWN = 5  # unexpected names quoted in a message; the count covers the rest
+
+
+def check_unexpected(flat: dict[str, np.ndarray], used: set[str], *, scope: str = "",
+                     skip: tuple[str, ...] = (), strict: bool = True, what: str = "checkpoint"
+                     ) -> list[str]:
+    """Names in `flat` under `scope` that the loader did not read (`used`) and no `skip` pattern
+    (fnmatch, on the full name) marks as known to be skipped; sorted.
+
+    Such tensors mean the checkpoint holds more than its config describes (extra layers, another
+    architecture): with `strict` that is a CheckpointError naming the first few and the count;
+    `strict=False` loads anyway and says the same in a warning.
+    """
+    extra = sorted(k for k in flat if k.startswith(scope) and k not in used
+                   and not any(fnmatch.fnmatchcase(k, pat) for pat in skip))
+    if not extra:
+        return extra
+    source = getattr(flat, "path", None)
+    shown = ", ".join(repr(k) for k in extra[:_SHOWN]) + (", ..." if len(extra) > _SHOWN else "")
+    msg = (f"{what}{f' {source}' if source else ''}: {len(extra)} unexpected tensor(s) the config does "
+           f"not use: {shown}")
+    if strict:
+        raise CheckpointError(msg + " (strict=False loads without them)")
+    warnings.warn(msg + " (ignored: strict=False)", stacklevel=3)
+    return extra
 
 
 # ------------------------------------------------------------------------------------------

@@ -2,6 +2,7 @@
 
 import dataclasses
 import os
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -316,3 +317,114 @@ def test_bad_checkpoints_name_the_key():
     # a config that disagrees with the checkpoint fails on the first mismatching tensor
     with pytest.raises(CheckpointError, match="embed_tokens.weight"):
         L.params_from_hf(flat, dataclasses.replace(cfg, vocab_size=cfg.vocab_size + 1))
+
+
+# ----------------------------------------------------------------------------- HF loader gaps
+
+def _strictly(fn, *args, **kw):
+    """fn(*args, **kw) with any warning an error: a strict load must load without a word."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        return fn(*args, **kw)
+
+
+def _np_rms(x, w, eps):
+    return x / np.sqrt((x * x).mean(-1, keepdims=True) + eps) * w
+
+
+def test_hidden_act_is_read_and_used(params):
+    hub = {"vocab_size": 10, "hidden_size": 8, "intermediate_size": 12, "num_hidden_layers": 1,
+           "num_attention_heads": 2}
+    assert L.config_from_hf(hub).hidden_act == "silu"  # Qwen2's default
+    assert L.config_from_hf({**hub, "hidden_act": "relu"}).hidden_act == "relu"
+    assert L.config_from_hf({"text_config": {**hub, "hidden_act": "gelu"}}).hidden_act == "gelu"
+    for name in ("qwen2_tied", "qwen2_untied"):
+        assert L.config_from_hf(read_config(os.path.join(FIX, name))).hidden_act == "silu"
+    with pytest.raises(ValueError, match="unsupported activation 'xielu'; supported: silu, swish"):
+        L.config_from_hf({**hub, "hidden_act": "xielu"})
+    with pytest.raises(ValueError, match="LanguageConfig.hidden_act.*'tanh'"):
+        dataclasses.replace(CFG, hidden_act="tanh")
+    # one layer with its attention output zeroed is x + down(act(gate(n)) * up(n)), n = RMSNorm(x)
+    layer = params["layers"][0]
+    a = layer["self_attn"]
+    layer = {**layer, "self_attn": {**a, "o_proj": {"kernel": jnp.zeros_like(a["o_proj"]["kernel"])}}}
+    B, T = 1, 5
+    x = _normal(B, T, CFG.hidden_size)
+    pos = np.broadcast_to(np.arange(T), (B, T))
+    mask = _causal(jnp.ones((B, T), bool))
+    relu = dataclasses.replace(CFG, hidden_act="relu")
+    got, _ = LAYER(layer, relu, x, pos, mask)
+    m = layer["mlp"]
+    n = _np_rms(x, np.asarray(layer["post_attention_layernorm"]["weight"]), CFG.rms_eps)
+    gate, up = n @ np.asarray(m["gate_proj"]["kernel"]), n @ np.asarray(m["up_proj"]["kernel"])
+    ref = x + (np.maximum(gate, 0.0) * up) @ np.asarray(m["down_proj"]["kernel"])
+    np.testing.assert_allclose(got, ref, atol=1e-5)
+    silu, _ = LAYER(layer, CFG, x, pos, mask)
+    assert np.abs(np.asarray(silu) - np.asarray(got)).max() > 1e-3
+
+
+def test_unexpected_tensors_are_an_error_naming_them(tmp_path):
+    d = os.path.join(FIX, "qwen2_tied")  # 3 layers
+    cfg = L.config_from_hf(read_config(d))
+    flat = dict(load_checkpoint(d))
+    _strictly(L.params_from_hf, flat, cfg)
+    shallow = dataclasses.replace(cfg, num_layers=2)
+    with pytest.raises(CheckpointError, match=r"12 unexpected tensor\(s\).*"
+                                              r"'model.layers.2.input_layernorm.weight'.*strict=False"):
+        L.params_from_hf(flat, shallow)
+    with pytest.warns(UserWarning, match="12 unexpected.*model.layers.2"):
+        loose = L.params_from_hf(flat, shallow, strict=False)
+    assert len(loose["layers"]) == 2
+    # from disk: load_hf names the file, and strict=False goes through
+    from effvla_jax.weights import save_safetensors
+    save_safetensors(tmp_path / "model.safetensors", {**flat, "score.weight": np.ones((2, 64), np.float32)})
+    (tmp_path / "config.json").write_text(open(os.path.join(d, "config.json")).read())
+    with pytest.raises(CheckpointError, match=r"model.safetensors: 1 unexpected tensor\(s\).*'score.weight'"):
+        L.load_hf(str(tmp_path))
+    with pytest.warns(UserWarning, match="'score.weight'"):
+        L.load_hf(str(tmp_path), strict=False)
+
+
+def test_known_extra_parts_of_hf_checkpoints_are_skipped():
+    d = os.path.join(FIX, "qwen2_untied")
+    cfg = L.config_from_hf(read_config(d))
+    flat = dict(load_checkpoint(d))
+    _strictly(L.params_from_hf, flat, cfg)
+    _strictly(L.load_hf, d)
+    # tied config, checkpoint with a stored lm_head: HF ties it, so it is skipped
+    tied = dataclasses.replace(cfg, tie_embeddings=True)
+    assert "lm_head" not in _strictly(L.params_from_hf, flat, tied)
+    # RoPE frequency buffers of older transformers are recomputed, not loaded
+    inv = np.ones((cfg.head_dim // 2,), np.float32)
+    _strictly(L.params_from_hf, {**flat, "model.layers.0.self_attn.rotary_emb.inv_freq": inv}, cfg)
+    # a VLM: the LM under model.language_model., the rest is the VLM's other parts
+    vlm = {("model.language_model." + k.removeprefix("model.") if k.startswith("model.") else k): v
+           for k, v in flat.items()}
+    vlm["model.visual.patch_embed.proj.weight"] = np.ones((4, 4), np.float32)
+    got = _strictly(L.params_from_hf, vlm, cfg)
+    jax.tree.map(np.testing.assert_array_equal, got, L.params_from_hf(flat, cfg))
+    # ... but inside the LM the check holds
+    vlm["model.language_model.layers.2.mlp.up_proj.weight"] = np.ones((4, 4), np.float32)
+    with pytest.raises(CheckpointError, match="'model.language_model.layers.2.mlp.up_proj.weight'"):
+        L.params_from_hf(vlm, cfg)
+
+
+def test_activation_table_matches_transformers_formulas():
+    """effvla_jax.nn.ACTIVATIONS against numpy forms of transformers' ACT2FN definitions."""
+    import math
+
+    from effvla_jax import nn
+    x = np.linspace(-6, 6, 241).astype(np.float32)
+    erf = np.vectorize(math.erf)
+    tanh_form = 0.5 * x * (1 + np.tanh(math.sqrt(2 / math.pi) * (x + 0.044715 * x ** 3)))
+    ref = {"silu": x / (1 + np.exp(-x)), "swish": x / (1 + np.exp(-x)),
+           "gelu": 0.5 * x * (1 + erf(x / math.sqrt(2))), "gelu_pytorch_tanh": tanh_form,
+           "gelu_new": tanh_form, "gelu_fast": tanh_form, "quick_gelu": x / (1 + np.exp(-1.702 * x)),
+           "relu": np.maximum(x, 0)}
+    assert set(nn.ACTIVATIONS) == set(ref)
+    for name, want in ref.items():
+        np.testing.assert_allclose(nn.activation(name)(jnp.asarray(x)), want, atol=2e-6, err_msg=name)
+    # the exact and the tanh GELU are different functions (a swapped name would give other numbers)
+    assert np.abs(nn.activation("gelu")(x) - nn.activation("gelu_new")(x)).max() > 1e-4
+    with pytest.raises(ValueError, match="unsupported activation 'gelu_10'"):
+        nn.activation("gelu_10")

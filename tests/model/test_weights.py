@@ -227,6 +227,31 @@ def test_take(tmp_path):
         W.take({"b": np.zeros(2)}, "b", (3,))
 
 
+def test_take_records_what_it_read_and_unexpected_tensors_are_reported():
+    flat = {f"model.layers.{i}.w": np.zeros(2) for i in range(8)}
+    flat.update({"model.norm.weight": np.zeros(2), "vision.x": np.zeros(1), "rope.inv_freq": np.zeros(1)})
+    used: set[str] = set()
+    for key in ("layers.0.w", "layers.1.w", "norm.weight"):
+        W.take(flat, key, (2,), prefixes=("", "model."), used=used)
+    assert used == {"model.layers.0.w", "model.layers.1.w", "model.norm.weight"}
+    assert W.matched_prefix(flat, "norm.weight", ("", "model.")) == "model."
+    assert W.matched_prefix(flat, "lm_head.weight", ("", "model.")) is None
+    # six unread layers + two strays: the first five named, then the count says the rest
+    with pytest.raises(CheckpointError) as e:
+        W.check_unexpected(flat, used, what="lm")
+    msg = str(e.value)
+    assert msg.startswith("lm: 8 unexpected tensor(s)") and "\n" not in msg
+    assert "'model.layers.2.w'" in msg and "'model.layers.6.w', ..." in msg and "strict=False" in msg
+    # scope restricts the check to one part of the file; skip patterns (fnmatch) mark known extras
+    with pytest.raises(CheckpointError, match=r"6 unexpected.*'model.layers.2.w'"):
+        W.check_unexpected(flat, used, scope="model.")
+    assert W.check_unexpected(flat, used, skip=("model.layers.*", "vision.*", "*.inv_freq")) == []
+    # strict=False: the same names, as a warning, and returned
+    with pytest.warns(UserWarning, match=r"2 unexpected tensor\(s\).*'rope.inv_freq', 'vision.x'"):
+        got = W.check_unexpected(flat, used, skip=("model.*",), strict=False)
+    assert got == ["rope.inv_freq", "vision.x"]
+
+
 def test_flatten_unflatten():
     tree = {"embed_tokens": {"weight": 1}, "layers": [{"q": {"kernel": 2}}, {"q": {"kernel": 3}}],
             "norm": {"weight": 4}, "frozen": None}
