@@ -67,28 +67,21 @@ class LanguageConfig:
 
 # ----------------------------------------------------------------------------- init
 
-def _dense(key: jax.Array, n_in: int, n_out: int, dtype, bias: bool, std: float = 0.02) -> Params:
-    p = {"kernel": (std * jax.random.normal(key, (n_in, n_out), jnp.float32)).astype(dtype)}
-    if bias:
-        p["bias"] = jnp.zeros((n_out,), dtype)
-    return p
-
-
 def init_layer(key: jax.Array, cfg: LanguageConfig, dtype=jnp.float32) -> Params:
     """One decoder layer at random init (HF-style: normal(0.02) kernels, zero bias, unit norms)."""
     E, H, K, D, F = cfg.hidden_size, cfg.num_heads, cfg.num_kv_heads, cfg.head_dim, cfg.intermediate_size
     ks = jax.random.split(key, 7)
     return {
         "self_attn": {
-            "q_proj": _dense(ks[0], E, H * D, dtype, True),
-            "k_proj": _dense(ks[1], E, K * D, dtype, True),
-            "v_proj": _dense(ks[2], E, K * D, dtype, True),
-            "o_proj": _dense(ks[3], H * D, E, dtype, False),
+            "q_proj": nn.dense_init(ks[0], E, H * D, dtype, bias=True, std=0.02),
+            "k_proj": nn.dense_init(ks[1], E, K * D, dtype, bias=True, std=0.02),
+            "v_proj": nn.dense_init(ks[2], E, K * D, dtype, bias=True, std=0.02),
+            "o_proj": nn.dense_init(ks[3], H * D, E, dtype, bias=False, std=0.02),
         },
         "mlp": {
-            "gate_proj": _dense(ks[4], E, F, dtype, False),
-            "up_proj": _dense(ks[5], E, F, dtype, False),
-            "down_proj": _dense(ks[6], F, E, dtype, False),
+            "gate_proj": nn.dense_init(ks[4], E, F, dtype, bias=False, std=0.02),
+            "up_proj": nn.dense_init(ks[5], E, F, dtype, bias=False, std=0.02),
+            "down_proj": nn.dense_init(ks[6], F, E, dtype, bias=False, std=0.02),
         },
         "input_layernorm": {"weight": jnp.ones((E,), dtype)},
         "post_attention_layernorm": {"weight": jnp.ones((E,), dtype)},
@@ -118,20 +111,6 @@ def embed(params: Params, cfg: LanguageConfig, ids: jax.Array) -> jax.Array:
     if not jnp.issubdtype(ids.dtype, jnp.integer):
         raise TypeError(f"language.embed: ids must be integers, got {ids.dtype}")
     return jnp.take(params["embed_tokens"]["weight"], ids, axis=0)
-
-
-def rms_norm(x: jax.Array, weight: jax.Array, eps: float) -> jax.Array:
-    """Qwen2RMSNorm: normalise in fp32, cast back to x's dtype, then scale (HF's exact order)."""
-    xf = x.astype(jnp.float32)
-    xf = xf * jax.lax.rsqrt(jnp.mean(xf * xf, axis=-1, keepdims=True) + eps)
-    return weight * xf.astype(x.dtype)
-
-
-def linear(p: Params, x: jax.Array) -> jax.Array:
-    y = x @ p["kernel"]
-    if "bias" in p:
-        y = y + p["bias"]
-    return y
 
 
 def rope_cos_sin(positions: jax.Array, head_dim: int, theta: float) -> tuple[jax.Array, jax.Array]:
@@ -224,14 +203,14 @@ def decoder_layer(layer: Params, cfg: LanguageConfig, x: jax.Array, positions: j
     H, K, D = cfg.num_heads, cfg.num_kv_heads, cfg.head_dim
     layer = vector_pack.unpack(layer)  # no-op unless policy.pack_vectors packed it
     a = layer["self_attn"]
-    h = rms_norm(x, layer["input_layernorm"]["weight"], cfg.rms_eps)
+    h = nn.rms_norm(x, layer["input_layernorm"]["weight"], cfg.rms_eps)
     if "qkv_proj" in a:  # fused (fuse_projections): one GEMM instead of three
-        q, k, v = jnp.split(linear(a["qkv_proj"], h), [H * D, (H + K) * D], axis=-1)
+        q, k, v = jnp.split(nn.dense(a["qkv_proj"], h), [H * D, (H + K) * D], axis=-1)
         q, k, v = q.reshape(B, T, H, D), k.reshape(B, T, K, D), v.reshape(B, T, K, D)
     else:
-        q = linear(a["q_proj"], h).reshape(B, T, H, D)
-        k = linear(a["k_proj"], h).reshape(B, T, K, D)
-        v = linear(a["v_proj"], h).reshape(B, T, K, D)
+        q = nn.dense(a["q_proj"], h).reshape(B, T, H, D)
+        k = nn.dense(a["k_proj"], h).reshape(B, T, K, D)
+        v = nn.dense(a["v_proj"], h).reshape(B, T, K, D)
     cos, sin = rope_cos_sin(positions, D, cfg.rope_theta)
     q = apply_rope(q, cos, sin)
     k = apply_rope(k, cos, sin)
@@ -245,14 +224,14 @@ def decoder_layer(layer: Params, cfg: LanguageConfig, x: jax.Array, positions: j
     else:
         k_all, v_all = k, v
     o = attention_core(q, k_all, v_all, mask, cfg.attn_impl)
-    x = x + linear(a["o_proj"], o.reshape(B, T, H * D))
+    x = x + nn.dense(a["o_proj"], o.reshape(B, T, H * D))
     m = layer["mlp"]
-    h = rms_norm(x, layer["post_attention_layernorm"]["weight"], cfg.rms_eps)
+    h = nn.rms_norm(x, layer["post_attention_layernorm"]["weight"], cfg.rms_eps)
     if "gate_up_proj" in m:
-        gate, up = jnp.split(linear(m["gate_up_proj"], h), 2, axis=-1)
+        gate, up = jnp.split(nn.dense(m["gate_up_proj"], h), 2, axis=-1)
     else:
-        gate, up = linear(m["gate_proj"], h), linear(m["up_proj"], h)
-    x = x + linear(m["down_proj"], nn.activation(cfg.hidden_act)(gate) * up)
+        gate, up = nn.dense(m["gate_proj"], h), nn.dense(m["up_proj"], h)
+    x = x + nn.dense(m["down_proj"], nn.activation(cfg.hidden_act)(gate) * up)
     return x, (k, v)
 
 
@@ -305,7 +284,7 @@ def forward_all(params: Params, cfg: LanguageConfig, embeds: jax.Array, position
             kv_list.append(kv)
             out_list.append(x)
         kvs, layer_outs = tuple(kv_list), tuple(out_list)
-    hidden = rms_norm(x, params["norm"]["weight"], cfg.rms_eps)
+    hidden = nn.rms_norm(x, params["norm"]["weight"], cfg.rms_eps)
     return hidden, kvs, layer_outs
 
 

@@ -31,7 +31,8 @@ from effvla_jax import language, vector_pack, vision
 from effvla_jax.heads import fast as fast_head
 from effvla_jax.heads import flow, kvshare
 from effvla_jax.heads import mlp as mlp_head
-from effvla_jax.heads.common import HeadConfig, dense, dense_init, head_lm_cfg, mlp2
+from effvla_jax.heads.common import HeadConfig, head_lm_cfg, mlp2
+from effvla_jax.nn import dense, dense_init
 from effvla_jax.language import LanguageConfig
 from effvla_jax.vision import VisionConfig
 

@@ -86,11 +86,6 @@ class VisionConfig:
 
 # ----------------------------------------------------------------------------- init
 
-def _dense(key: jax.Array, n_in: int, n_out: int, dtype, std: float = 0.02) -> Params:
-    return {"kernel": (std * jax.random.normal(key, (n_in, n_out), jnp.float32)).astype(dtype),
-            "bias": jnp.zeros((n_out,), dtype)}
-
-
 def _ln(n: int, dtype) -> Params:
     return {"weight": jnp.ones((n,), dtype), "bias": jnp.zeros((n,), dtype)}
 
@@ -100,10 +95,10 @@ def _init_layer(key: jax.Array, cfg: VisionConfig, dtype) -> Params:
     ks = jax.random.split(key, 6)
     return {
         "layer_norm1": _ln(E, dtype),
-        "self_attn": {n: _dense(k, E, E, dtype) for n, k in
+        "self_attn": {n: nn.dense_init(k, E, E, dtype, std=0.02) for n, k in
                       zip(("q_proj", "k_proj", "v_proj", "out_proj"), ks[:4])},
         "layer_norm2": _ln(E, dtype),
-        "mlp": {"fc1": _dense(ks[4], E, F, dtype), "fc2": _dense(ks[5], F, E, dtype)},
+        "mlp": {"fc1": nn.dense_init(ks[4], E, F, dtype, std=0.02), "fc2": nn.dense_init(ks[5], F, E, dtype, std=0.02)},
     }
 
 
@@ -113,7 +108,7 @@ def init(key: jax.Array, cfg: VisionConfig, dtype=jnp.float32) -> Params:
     k_patch, k_pos, k_layers, k_head = jax.random.split(key, 4)
     params: Params = {
         "embeddings": {
-            "patch_embedding": _dense(k_patch, cfg.patch_dim, E, dtype),
+            "patch_embedding": nn.dense_init(k_patch, cfg.patch_dim, E, dtype, std=0.02),
             "position_embedding": {"weight": (0.02 * jax.random.normal(
                 k_pos, (cfg.position_table_size, E), jnp.float32)).astype(dtype)},
         },
@@ -128,33 +123,19 @@ def init(key: jax.Array, cfg: VisionConfig, dtype=jnp.float32) -> Params:
             "attention": {
                 "in_proj_kernel": (0.02 * jax.random.normal(kh[1], (E, 3 * E), jnp.float32)).astype(dtype),
                 "in_proj_bias": jnp.zeros((3 * E,), dtype),
-                "out_proj": _dense(kh[2], E, E, dtype),
+                "out_proj": nn.dense_init(kh[2], E, E, dtype, std=0.02),
             },
             "layernorm": _ln(E, dtype),
-            "mlp": {"fc1": _dense(kh[3], E, cfg.intermediate_size, dtype),
-                    "fc2": _dense(kh[4], cfg.intermediate_size, E, dtype)},
+            "mlp": {"fc1": nn.dense_init(kh[3], E, cfg.intermediate_size, dtype, std=0.02),
+                    "fc2": nn.dense_init(kh[4], cfg.intermediate_size, E, dtype, std=0.02)},
         }
     return params
 
 
 # ----------------------------------------------------------------------------- blocks
 
-def layer_norm(p: Params, x: jax.Array, eps: float) -> jax.Array:
-    """LayerNorm with fp32 statistics, output in x's dtype (torch's behaviour for bf16)."""
-    xf = x.astype(jnp.float32)
-    mu = jnp.mean(xf, axis=-1, keepdims=True)
-    var = jnp.mean(jnp.square(xf - mu), axis=-1, keepdims=True)
-    y = (xf - mu) * jax.lax.rsqrt(var + eps)
-    y = y * p["weight"].astype(jnp.float32) + p["bias"].astype(jnp.float32)
-    return y.astype(x.dtype)
-
-
-def _linear(p: Params, x: jax.Array) -> jax.Array:
-    return x @ p["kernel"] + p["bias"]
-
-
 def _mlp(p: Params, cfg: VisionConfig, x: jax.Array) -> jax.Array:
-    return _linear(p["fc2"], nn.activation(cfg.hidden_act)(_linear(p["fc1"], x)))
+    return nn.dense(p["fc2"], nn.activation(cfg.hidden_act)(nn.dense(p["fc1"], x)))
 
 
 def _encoder_layer(layer: Params, cfg: VisionConfig, x: jax.Array, mask: jax.Array) -> jax.Array:
@@ -163,16 +144,16 @@ def _encoder_layer(layer: Params, cfg: VisionConfig, x: jax.Array, mask: jax.Arr
     D = E // H
     layer = vector_pack.unpack(layer)  # no-op unless policy.pack_vectors packed it
     a = layer["self_attn"]
-    h = layer_norm(layer["layer_norm1"], x, cfg.layer_norm_eps)
+    h = nn.layer_norm(layer["layer_norm1"], x, cfg.layer_norm_eps)
     if "qkv_proj" in a:  # fused (fuse_projections)
-        q, k, v = (t.reshape(B, N, H, D) for t in jnp.split(_linear(a["qkv_proj"], h), 3, axis=-1))
+        q, k, v = (t.reshape(B, N, H, D) for t in jnp.split(nn.dense(a["qkv_proj"], h), 3, axis=-1))
     else:
-        q = _linear(a["q_proj"], h).reshape(B, N, H, D)
-        k = _linear(a["k_proj"], h).reshape(B, N, H, D)
-        v = _linear(a["v_proj"], h).reshape(B, N, H, D)
+        q = nn.dense(a["q_proj"], h).reshape(B, N, H, D)
+        k = nn.dense(a["k_proj"], h).reshape(B, N, H, D)
+        v = nn.dense(a["v_proj"], h).reshape(B, N, H, D)
     o = attention_core(q, k, v, mask, cfg.attn_impl).reshape(B, N, E)
-    x = x + _linear(a["out_proj"], o)
-    h = layer_norm(layer["layer_norm2"], x, cfg.layer_norm_eps)
+    x = x + nn.dense(a["out_proj"], o)
+    h = nn.layer_norm(layer["layer_norm2"], x, cfg.layer_norm_eps)
     return x + _mlp(layer["mlp"], cfg, h)
 
 
@@ -189,8 +170,8 @@ def _map_head(p: Params, cfg: VisionConfig, x: jax.Array, key_valid: jax.Array) 
     k = (x @ wk + bk).reshape(B, N, H, D)
     v = (x @ wv + bv).reshape(B, N, H, D)
     o = attention_core(q, k, v, key_valid[:, None, :], cfg.attn_impl).reshape(B, 1, E)
-    h = _linear(a["out_proj"], o)
-    h = h + _mlp(p["mlp"], cfg, layer_norm(p["layernorm"], h, cfg.layer_norm_eps))
+    h = nn.dense(a["out_proj"], o)
+    h = h + _mlp(p["mlp"], cfg, nn.layer_norm(p["layernorm"], h, cfg.layer_norm_eps))
     return h[:, 0]
 
 
@@ -205,7 +186,7 @@ def _encode(params: Params, cfg: VisionConfig, x: jax.Array, key_valid: jax.Arra
         raise ValueError(f"vision: params have {n} layers, config says {cfg.num_layers}")
     for i in range(n):
         x = _encoder_layer(jax.tree.map(lambda w: w[i], layers) if stacked else layers[i], cfg, x, mask)
-    x = layer_norm(params["post_layernorm"], x, cfg.layer_norm_eps)
+    x = nn.layer_norm(params["post_layernorm"], x, cfg.layer_norm_eps)
     pooled = _map_head(params["head"], cfg, x, key_valid) if cfg.use_head else None
     return x, pooled
 
@@ -274,7 +255,7 @@ def apply(params: Params, cfg: VisionConfig, pixel_values: jax.Array
     dtype = emb["patch_embedding"]["kernel"].dtype
     pixels = crop_to_patches(pixel_values.astype(dtype), cfg.patch_size)
     patches = patchify(pixels, cfg.patch_size)
-    x = _linear(emb["patch_embedding"], patches) + emb["position_embedding"]["weight"][None]
+    x = nn.dense(emb["patch_embedding"], patches) + emb["position_embedding"]["weight"][None]
     return _encode(params, cfg, x, jnp.ones(x.shape[:2], bool))
 
 
@@ -356,7 +337,7 @@ def apply_naflex(params: Params, cfg: VisionConfig, patches: jax.Array,
     ss = _check_spatial(spatial_shapes, B, N)
     emb = params["embeddings"]
     dtype = emb["patch_embedding"]["kernel"].dtype
-    x = _linear(emb["patch_embedding"], patches.astype(dtype))
+    x = nn.dense(emb["patch_embedding"], patches.astype(dtype))
     x = x + resize_positions(emb["position_embedding"]["weight"], ss, N)
     return _encode(params, cfg, x, jnp.asarray(patch_mask, bool))
 

@@ -1,4 +1,5 @@
-"""Pieces shared by the action heads: the head config, dense layers, the small MLPs, time features.
+"""Pieces shared by the action heads: the head config, the small MLPs, time features, masks (dense layers
+and norms are effvla_jax.nn's).
 
 Param layout follows the authors' torch heads (starVLA `EffVLA_VLMInitHead` / `Pi0_KVShareHead`):
 `state_encoder` and `action_decoder` are two-layer ReLU MLPs {'layer1', 'layer2'} of
@@ -16,6 +17,8 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+
+from effvla_jax.nn import dense, dense_init
 
 Params = dict[str, Any]
 
@@ -72,24 +75,7 @@ class HeadConfig:
             raise ValueError("HeadConfig: need 0 < noise_s <= 1 and positive Beta parameters")
 
 
-# ----------------------------------------------------------------------------- dense layers
-
-def dense_init(key: jax.Array, n_in: int, n_out: int, dtype, bias: bool = True,
-               std: float | None = None) -> Params:
-    """Linear layer; default std 1/sqrt(n_in) keeps activations O(1) through the small MLPs."""
-    std = (1.0 / math.sqrt(n_in)) if std is None else std
-    p = {"kernel": (std * jax.random.normal(key, (n_in, n_out), jnp.float32)).astype(dtype)}
-    if bias:
-        p["bias"] = jnp.zeros((n_out,), dtype)
-    return p
-
-
-def dense(p: Params, x: jax.Array) -> jax.Array:
-    y = x @ p["kernel"].astype(x.dtype)
-    if "bias" in p:
-        y = y + p["bias"].astype(x.dtype)
-    return y
-
+# ----------------------------------------------------------------------------- small MLPs
 
 def mlp2_init(key: jax.Array, n_in: int, n_hidden: int, n_out: int, dtype) -> Params:
     k1, k2 = jax.random.split(key)
@@ -99,13 +85,6 @@ def mlp2_init(key: jax.Array, n_in: int, n_hidden: int, n_out: int, dtype) -> Pa
 def mlp2(p: Params, x: jax.Array) -> jax.Array:
     """Linear -> ReLU -> Linear (the authors' state encoder / action decoder)."""
     return dense(p["layer2"], jax.nn.relu(dense(p["layer1"], x)))
-
-
-def rms_norm(x: jax.Array, weight: jax.Array, eps: float = 1e-6) -> jax.Array:
-    """RMSNorm in fp32, cast back, then scale (Qwen2 order)."""
-    xf = x.astype(jnp.float32)
-    xf = xf * jax.lax.rsqrt(jnp.mean(xf * xf, axis=-1, keepdims=True) + eps)
-    return weight.astype(x.dtype) * xf.astype(x.dtype)
 
 
 # ----------------------------------------------------------------------------- time features

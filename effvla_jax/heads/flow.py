@@ -24,9 +24,9 @@ import jax
 import jax.numpy as jnp
 
 from effvla_jax import language
-from effvla_jax.heads.common import (HeadConfig, Params, check_kv, dense, dense_init, head_lm_cfg,
-                                     head_positions, kvshare_mask, mlp2, mlp2_init, rms_norm,
-                                     timestep_features)
+from effvla_jax.heads.common import (HeadConfig, Params, check_kv, head_lm_cfg, head_positions, kvshare_mask,
+                                     mlp2, mlp2_init, timestep_features)
+from effvla_jax.nn import dense, dense_init, rms_norm
 from effvla_jax.heads.kvshare import cond_tokens, select_kv
 
 KV = tuple[jax.Array, jax.Array]

@@ -15,19 +15,15 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from effvla_jax.heads.common import HeadConfig, Params, dense, dense_init, mlp2_init
+from effvla_jax.heads.common import HeadConfig, Params, mlp2_init
+from effvla_jax.nn import dense, dense_init, layer_norm
 
 
 def _ln_init(n: int, dtype) -> Params:
     return {"weight": jnp.ones((n,), dtype), "bias": jnp.zeros((n,), dtype)}
 
 
-def layer_norm(p: Params, x: jax.Array, eps: float = 1e-5) -> jax.Array:
-    xf = x.astype(jnp.float32)
-    mu = jnp.mean(xf, -1, keepdims=True)
-    var = jnp.mean(jnp.square(xf - mu), -1, keepdims=True)
-    y = (xf - mu) * jax.lax.rsqrt(var + eps)
-    return (y * p["weight"].astype(jnp.float32) + p["bias"].astype(jnp.float32)).astype(x.dtype)
+LN_EPS = 1e-5   # torch.nn.LayerNorm's default, as the authors' MLP-ResNet uses
 
 
 def init(key: jax.Array, hcfg: HeadConfig, hidden: int, chunk: int, action_dim: int,
@@ -62,10 +58,10 @@ def query_embeds(params: Params, batch: int) -> jax.Array:
 def apply(params: Params, hidden_at_queries: jax.Array) -> jax.Array:
     """LM hidden states at the queries [B, C, E] -> actions [B, C, A]."""
     p = params["mlp_resnet"]
-    x = jax.nn.relu(dense(p["fc1"], layer_norm(p["layer_norm1"], hidden_at_queries)))
+    x = jax.nn.relu(dense(p["fc1"], layer_norm(p["layer_norm1"], hidden_at_queries, LN_EPS)))
     for blk in p["blocks"]:
-        x = x + jax.nn.relu(dense(blk["fc"], layer_norm(blk["norm"], x)))
-    return dense(p["fc2"], layer_norm(p["layer_norm2"], x))
+        x = x + jax.nn.relu(dense(blk["fc"], layer_norm(blk["norm"], x, LN_EPS)))
+    return dense(p["fc2"], layer_norm(p["layer_norm2"], x, LN_EPS))
 
 
 def l1_loss(pred: jax.Array, actions: jax.Array) -> jax.Array:
