@@ -6,7 +6,8 @@ Images -> [-1, 1] -> vision tower per image -> projector -> prefix = [vision tok
 (proprio token: OFT / FAST only), instruction tokens (ChatML, tokenised outside)] -> Qwen2.5.
 Position ids count valid prefix tokens (padding is skipped); attention is causal over the prefix.
 The heads (effvla_jax/heads/) then read either the LM hidden states (OFT), its per-layer KV cache
-(OFT-TF, EffVLA, pi0, their r4 / vlminit variants), or decode through the LM (FAST).
+(OFT-TF, EffVLA, pi0, their r4 / vlminit variants), or decode through the LM (FAST). Each head module
+has the same init / act / loss (heads/common.py: `Head`); `HEADS` maps HeadConfig.kind to its module.
 
 Mixed precision: parameters are stored in `param_dtype` and cast to `compute_dtype` on entry to
 `act` / `loss` (fp32 masters + bf16 compute for training, bf16 throughout for latency); norms,
@@ -31,7 +32,7 @@ from effvla_jax import language, vector_pack, vision
 from effvla_jax.heads import fast as fast_head
 from effvla_jax.heads import flow, kvshare
 from effvla_jax.heads import mlp as mlp_head
-from effvla_jax.heads.common import HeadConfig, head_lm_cfg, mlp2
+from effvla_jax.heads.common import Head, HeadConfig, Prefix, mlp2
 from effvla_jax.nn import dense, dense_init
 from effvla_jax.language import LanguageConfig
 from effvla_jax.vision import VisionConfig
@@ -44,6 +45,9 @@ HEAD_KIND = {"fast": "fast", "oft": "mlp", "oft_tf": "kvshare", "oft_tf_r4": "kv
 VLM_INIT = ("effvla", "effvla_r4", "pi0_vlminit")
 DTYPES = {"float32": jnp.float32, "fp32": jnp.float32, "bfloat16": jnp.bfloat16, "bf16": jnp.bfloat16,
           "float16": jnp.float16, "fp16": jnp.float16}
+
+# HeadConfig.kind -> head module; create / act / loss call through this table only.
+HEADS: dict[str, Head] = {"mlp": mlp_head, "kvshare": kvshare, "flow": flow, "fast": fast_head}
 
 # Python-level trace counters: they only move when jit (re)traces act / loss.
 TRACE_COUNTS: collections.Counter = collections.Counter()
@@ -133,7 +137,7 @@ class PolicyConfig:
     @property
     def proprio_in_prefix(self) -> bool:
         """OFT and FAST put the proprio token into the LM prefix; KV-share heads into the head."""
-        return bool(self.proprio_dim) and self.head.kind in ("mlp", "fast")
+        return bool(self.proprio_dim) and HEADS[self.head.kind].PROPRIO_IN_PREFIX
 
     @property
     def prefix_len(self) -> int:
@@ -185,17 +189,6 @@ def vlm_init(language_params: Params, head_params: Params, depth: int) -> Params
     return out
 
 
-def _init_head(key: jax.Array, cfg: PolicyConfig, dtype) -> Params:
-    h, E = cfg.head, cfg.language.hidden_size
-    if h.kind == "mlp":
-        return mlp_head.init(key, h, E, cfg.chunk, cfg.action_dim, cfg.proprio_dim, dtype)
-    if h.kind == "kvshare":
-        return kvshare.init(key, h, cfg.language, cfg.chunk, cfg.action_dim, cfg.proprio_dim, dtype)
-    if h.kind == "flow":
-        return flow.init(key, h, cfg.language, cfg.chunk, cfg.action_dim, cfg.proprio_dim, dtype)
-    return fast_head.init(key, h, E, cfg.proprio_dim, dtype)
-
-
 def create(key: jax.Array, cfg: PolicyConfig) -> Params:
     """Random params {'vision', 'projector', 'language', 'head'} in cfg.param_dtype.
 
@@ -212,7 +205,7 @@ def create(key: jax.Array, cfg: PolicyConfig) -> Params:
         "vision": vision.init(kv, cfg.vision, dtype),
         "projector": proj,
         "language": language.init(kl, cfg.language, dtype),
-        "head": _init_head(kh, cfg, dtype),
+        "head": HEADS[cfg.head.kind].init(kh, cfg, dtype),
     }
     if cfg.head.vlm_init:
         params["head"] = vlm_init(params["language"], params["head"], cfg.head.depth)
@@ -350,9 +343,9 @@ def encode_images(p: Params, cfg: PolicyConfig, images: jax.Array, dtype) -> jax
     return h
 
 
-def build_prefix(p: Params, cfg: PolicyConfig, obs: dict, dtype
-                 ) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """(embeds [B, P, E], positions [B, P] int32, valid [B, P] bool) of the LM prefix."""
+def build_prefix(p: Params, cfg: PolicyConfig, obs: dict, dtype) -> Prefix:
+    """Prefix(embeds [B, P, E], positions [B, P] int32, valid [B, P] bool) of the LM prefix (a NamedTuple,
+    so it unpacks as the triple)."""
     vis = encode_images(p, cfg, obs["images"], dtype)
     B = vis.shape[0]
     parts = [vis]
@@ -366,74 +359,18 @@ def build_prefix(p: Params, cfg: PolicyConfig, obs: dict, dtype
     embeds = jnp.concatenate(parts, axis=1)
     valid = jnp.concatenate(valid, axis=1)
     positions = jnp.maximum(jnp.cumsum(valid.astype(jnp.int32), axis=1) - 1, 0)
-    return embeds, positions, valid
-
-
-def _proprio(cfg: PolicyConfig, obs: dict) -> jax.Array | None:
-    return obs["proprio"] if cfg.proprio_dim and not cfg.proprio_in_prefix else None
-
-
-def _oft_forward(p: Params, cfg: PolicyConfig, embeds, positions, valid) -> jax.Array:
-    """LM over [prefix, action queries]; queries see the valid prefix and each other."""
-    B, P, _ = embeds.shape
-    C = cfg.chunk
-    q = mlp_head.query_embeds(p["head"], B).astype(embeds.dtype)
-    x = jnp.concatenate([embeds, q], axis=1)
-    v = jnp.concatenate([valid, jnp.ones((B, C), bool)], axis=1)
-    n_valid = jnp.sum(valid.astype(jnp.int32), axis=1)
-    pos = jnp.concatenate([positions, n_valid[:, None] + jnp.arange(C)[None]], axis=1)
-    is_q = jnp.arange(P + C) >= P
-    mask = language.attention_mask(v, v, causal=True) | (is_q[:, None] & is_q[None, :])[None]
-    hidden, _ = language.forward(p["language"], cfg.language, x, pos, mask)
-    return mlp_head.apply(p["head"], hidden[:, P:]).astype(jnp.float32)
-
-
-def _backbone_kv(p: Params, cfg: PolicyConfig, embeds, positions, valid):
-    mask = language.attention_mask(valid, valid, causal=True)
-    _, kv = language.forward(p["language"], cfg.language, embeds, positions, mask)
-    return kv
-
-
-def _fast_tables(cfg: PolicyConfig):
-    if cfg.fast_tokenizer is None:
-        raise ValueError("policy: the FAST substrate needs a fitted tokenizer: "
-                         "cfg = policy.with_fast_tokenizer(cfg, fast_tokenizer.fit(chunks, cfg.fast))")
-    from effvla_jax import fast_tokenizer
-    return fast_tokenizer.tables(cfg.fast_tokenizer.tok)
+    return Prefix(embeds, positions, valid)
 
 
 # ----------------------------------------------------------------------------- act / loss
 
 def act(params: Params, cfg: PolicyConfig, obs: dict, key: jax.Array) -> tuple[jax.Array, dict]:
-    """Action chunk [B, chunk, action_dim] (fp32, normalised units) and aux outputs."""
+    """Action chunk [B, chunk, action_dim] (fp32, normalised units) and aux outputs (FAST: its ids)."""
     TRACE_COUNTS["act"] += 1
     _check_obs(cfg, obs)
-    if cfg.substrate == "fast":
-        _fast_tables(cfg)                              # fail before any compute without a tokenizer
     dtype = as_dtype(cfg.compute_dtype)
     p = cast(params, dtype)
-    embeds, positions, valid = build_prefix(p, cfg, obs, dtype)
-    kind = cfg.head.kind
-    aux: dict = {}
-    if kind == "mlp":
-        chunk = _oft_forward(p, cfg, embeds, positions, valid)
-    elif kind == "kvshare":
-        kv = _backbone_kv(p, cfg, embeds, positions, valid)
-        chunk = kvshare.apply(p["head"], cfg.head, cfg.language, kv, valid, _proprio(cfg, obs))
-    elif kind == "flow":
-        kv = _backbone_kv(p, cfg, embeds, positions, valid)
-        chunk = flow.sample(p["head"], cfg.head, cfg.language, kv, valid, key, cfg.action_dim,
-                            _proprio(cfg, obs))
-    else:
-        from effvla_jax import fast_tokenizer
-        tables = _fast_tables(cfg)
-        offset, V, eos = cfg.fast_ids()
-        ids, ok, steps = fast_head.greedy_decode(p["language"], cfg.language, embeds, positions, valid,
-                                                 offset, V, eos, cfg.fast.max_tokens,
-                                                 head_lm_cfg(cfg.head, cfg.language))
-        chunk = fast_tokenizer.decode_jax(tables, cfg.fast, ids, ok).astype(jnp.float32)
-        aux = {"fast_ids": ids, "fast_valid": ok, "decode_steps": steps}
-    return chunk, aux
+    return HEADS[cfg.head.kind].act(p, cfg, build_prefix(p, cfg, obs, dtype), obs, key)
 
 
 def loss(params: Params, cfg: PolicyConfig, batch: dict, key: jax.Array) -> tuple[jax.Array, dict]:
@@ -452,30 +389,5 @@ def loss(params: Params, cfg: PolicyConfig, batch: dict, key: jax.Array) -> tupl
                          f"got {tuple(actions.shape)}")
     dtype = as_dtype(cfg.compute_dtype)
     p = cast(params, dtype)
-    embeds, positions, valid = build_prefix(p, cfg, batch, dtype)
-    kind = cfg.head.kind
-    if kind in ("mlp", "kvshare"):
-        if kind == "mlp":
-            pred = _oft_forward(p, cfg, embeds, positions, valid)
-        else:
-            kv = _backbone_kv(p, cfg, embeds, positions, valid)
-            pred = kvshare.apply(p["head"], cfg.head, cfg.language, kv, valid, _proprio(cfg, batch))
-        val = mlp_head.l1_loss(pred, actions)
-        return val, {"loss": val, "l1": val}
-    if kind == "flow":
-        kv = _backbone_kv(p, cfg, embeds, positions, valid)
-        val, m = flow.loss(p["head"], cfg.head, cfg.language, kv, valid, actions, key, _proprio(cfg, batch))
-        return val, {"loss": val, **m}
-    offset, V, eos = cfg.fast_ids()
-    if "fast_tokens" in batch:
-        ids, fmask = batch["fast_tokens"], batch["fast_mask"]
-        if ids.shape != (B, cfg.fast.max_tokens) or fmask.shape != ids.shape:
-            raise ValueError(f"policy.loss: fast_tokens/fast_mask must be [B={B}, "
-                             f"{cfg.fast.max_tokens}], got {ids.shape} / {fmask.shape}")
-    else:
-        if cfg.fast_tokenizer is None:
-            _fast_tables(cfg)                          # raises the explanatory error
-        ids, fmask = fast_head.encode_actions(cfg.fast_tokenizer, cfg.fast, actions)
-    val, m = fast_head.ntp_loss(p["language"], cfg.language, embeds, positions, valid, ids, fmask,
-                                offset, eos)
-    return val, {"loss": val, **m}
+    val, metrics = HEADS[cfg.head.kind].loss(p, cfg, build_prefix(p, cfg, batch, dtype), batch, key)
+    return val, {"loss": val, **metrics}

@@ -1,5 +1,15 @@
-"""Pieces shared by the action heads: the head config, the small MLPs, time features, masks (dense layers
-and norms are effvla_jax.nn's).
+"""Pieces shared by the action heads: the head config, the head interface (`Head`, `Prefix`, the backbone KV
+pass), the small MLPs, time features, masks (dense layers and norms are effvla_jax.nn's).
+
+Every head module (mlp, kvshare, flow, fast) exposes the same `Head` interface, so the policy picks one
+from a table instead of branching on the kind:
+  init(key, cfg, dtype) -> head params;
+  act(p, cfg, prefix, obs, key) -> (chunk [B, C, A] fp32, aux);
+  loss(p, cfg, prefix, batch, key) -> (scalar fp32, metrics without 'loss', which the policy adds);
+  PROPRIO_IN_PREFIX: whether the proprio token joins the LM prefix (OFT, FAST) or the head's tokens.
+`cfg` is the whole PolicyConfig (typed as `PolicyLike`: heads never import the policy), `p` the whole
+param tree already cast to the compute dtype: OFT and FAST run the LM themselves, the KV-share and flow
+heads read its per-layer cache (`backbone_kv`).
 
 Param layout follows the authors' torch heads (starVLA `EffVLA_VLMInitHead` / `Pi0_KVShareHead`):
 `state_encoder` and `action_decoder` are two-layer ReLU MLPs {'layer1', 'layer2'} of
@@ -13,11 +23,12 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple, Protocol
 
 import jax
 import jax.numpy as jnp
 
+from effvla_jax import language
 from effvla_jax.nn import dense, dense_init
 
 Params = dict[str, Any]
@@ -73,6 +84,69 @@ class HeadConfig:
             raise ValueError("HeadConfig: kvshare heads use plain Qwen2 blocks")
         if not (0.0 < self.noise_s <= 1.0) or self.beta_alpha <= 0 or self.beta_beta <= 0:
             raise ValueError("HeadConfig: need 0 < noise_s <= 1 and positive Beta parameters")
+
+
+# ----------------------------------------------------------------------------- the head interface
+
+class PolicyLike(Protocol):
+    """The PolicyConfig fields the heads read (the policy's config satisfies it structurally)."""
+
+    @property
+    def head(self) -> HeadConfig: ...
+    @property
+    def language(self) -> Any: ...          # language.LanguageConfig
+    @property
+    def chunk(self) -> int: ...
+    @property
+    def action_dim(self) -> int: ...
+    @property
+    def proprio_dim(self) -> int: ...
+    @property
+    def fast(self) -> Any: ...              # fast_tokenizer.FastConfig or None
+    @property
+    def fast_tokenizer(self) -> Any: ...    # heads.fast.FrozenTokenizer or None
+
+    def fast_ids(self) -> tuple[int, int, int]: ...
+
+
+class Prefix(NamedTuple):
+    """The LM prefix (policy.build_prefix): a tuple, so it still unpacks as (embeds, positions, valid)."""
+
+    embeds: jax.Array       # [B, P, E] compute dtype
+    positions: jax.Array    # [B, P] int32, counting valid tokens only
+    valid: jax.Array        # [B, P] bool
+
+
+class Head(Protocol):
+    """What each head module provides (modules satisfy a Protocol structurally)."""
+
+    PROPRIO_IN_PREFIX: bool
+
+    def init(self, key: jax.Array, cfg: PolicyLike, dtype: Any) -> Params: ...
+
+    def act(self, p: Params, cfg: PolicyLike, prefix: Prefix, obs: dict, key: jax.Array
+            ) -> tuple[jax.Array, dict]: ...
+
+    def loss(self, p: Params, cfg: PolicyLike, prefix: Prefix, batch: dict, key: jax.Array
+             ) -> tuple[jax.Array, dict]: ...
+
+
+def backbone_kv(lm_params: Params, lm_cfg: Any, prefix: Prefix) -> tuple:
+    """Per-layer (k, v) [B, P, K, D] of the LM over the prefix (causal, padding masked)."""
+    mask = language.attention_mask(prefix.valid, prefix.valid, causal=True)
+    _, kv = language.forward(lm_params, lm_cfg, prefix.embeds, prefix.positions, mask)
+    return kv
+
+
+def head_proprio(cfg: PolicyLike, obs: dict) -> jax.Array | None:
+    """The proprio input of a head that embeds it itself (KV-share, flow); None without proprio."""
+    return obs["proprio"] if cfg.proprio_dim else None
+
+
+def l1_loss(pred: jax.Array, actions: jax.Array) -> jax.Array:
+    if pred.shape != actions.shape:
+        raise ValueError(f"l1_loss: prediction {pred.shape} vs target {actions.shape}")
+    return jnp.mean(jnp.abs(pred.astype(jnp.float32) - actions.astype(jnp.float32)))
 
 
 # ----------------------------------------------------------------------------- small MLPs

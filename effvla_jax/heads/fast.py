@@ -11,6 +11,7 @@ Inference: prefill the prefix, then greedy decode inside `lax.while_loop` with a
 buffer [B, P + M, K, D] per layer (slots past the written ones are masked), until every row has
 emitted EOS or M tokens exist; the argmax runs over the V FAST ids + EOS only (constrained
 decoding; it also avoids a full-vocabulary matmul per step). Then `fast_tokenizer.decode_jax`.
+Both run the LM themselves (`act` / `loss` of the head interface take the full param tree).
 
 Axis legend: B batch, P prefix tokens, M max FAST tokens, E hidden, K kv heads, D head dim,
 V FAST vocabulary, W LM vocabulary.
@@ -25,8 +26,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from effvla_jax import language
-from effvla_jax.heads.common import HeadConfig, Params, mlp2_init
+from effvla_jax import fast_tokenizer, language
+from effvla_jax.heads.common import Params, PolicyLike, Prefix, head_lm_cfg, mlp2_init
+
+PROPRIO_IN_PREFIX = True    # the proprio token is an LM prefix token (its state_encoder lives here)
 
 
 class FrozenTokenizer:
@@ -60,13 +63,48 @@ class FrozenTokenizer:
         return f"FrozenTokenizer({self.digest[:12]})"
 
 
-def init(key: jax.Array, hcfg: HeadConfig, hidden: int, proprio_dim: int, dtype=jnp.float32) -> Params:
+def init(key: jax.Array, cfg: PolicyLike, dtype: Any = jnp.float32) -> Params:
     """FAST has no head of its own; only the proprio encoder (a token in the LM prefix)."""
+    hcfg = cfg.head
     if hcfg.kind != "fast":
         raise ValueError(f"heads.fast.init: HeadConfig.kind is {hcfg.kind!r}, expected 'fast'")
-    if not proprio_dim:
+    if not cfg.proprio_dim:
         return {}
-    return {"state_encoder": mlp2_init(key, proprio_dim, hcfg.decoder_hidden, hidden, dtype)}
+    return {"state_encoder": mlp2_init(key, cfg.proprio_dim, hcfg.decoder_hidden, cfg.language.hidden_size,
+                                       dtype)}
+
+
+def _need_tokenizer(cfg: PolicyLike) -> None:
+    if cfg.fast_tokenizer is None:
+        raise ValueError("policy: the FAST substrate needs a fitted tokenizer: "
+                         "cfg = policy.with_fast_tokenizer(cfg, fast_tokenizer.fit(chunks, cfg.fast))")
+
+
+def act(p: Params, cfg: PolicyLike, prefix: Prefix, obs: dict, key: jax.Array) -> tuple[jax.Array, dict]:
+    """Greedy FAST decode through the LM, then the jittable FAST decode to a chunk (key unused: greedy)."""
+    _need_tokenizer(cfg)
+    tables = fast_tokenizer.tables(cfg.fast_tokenizer.tok)
+    offset, V, eos = cfg.fast_ids()
+    ids, ok, steps = greedy_decode(p["language"], cfg.language, *prefix, offset, V, eos, cfg.fast.max_tokens,
+                                   head_lm_cfg(cfg.head, cfg.language))
+    chunk = fast_tokenizer.decode_jax(tables, cfg.fast, ids, ok).astype(jnp.float32)
+    return chunk, {"fast_ids": ids, "fast_valid": ok, "decode_steps": steps}
+
+
+def loss(p: Params, cfg: PolicyLike, prefix: Prefix, batch: dict, key: jax.Array) -> tuple[jax.Array, dict]:
+    """Next-token loss over the FAST tokens: batch's pre-tokenised 'fast_tokens' [B, M] + 'fast_mask' [B, M],
+    or else its actions FAST-encoded on the host (pure_callback) with cfg.fast_tokenizer."""
+    offset, _, eos = cfg.fast_ids()
+    if "fast_tokens" in batch:
+        B, M = prefix.embeds.shape[0], cfg.fast.max_tokens
+        ids, fmask = batch["fast_tokens"], batch["fast_mask"]
+        if ids.shape != (B, M) or fmask.shape != ids.shape:
+            raise ValueError(f"policy.loss: fast_tokens/fast_mask must be [B={B}, {M}], "
+                             f"got {ids.shape} / {fmask.shape}")
+    else:
+        _need_tokenizer(cfg)
+        ids, fmask = encode_actions(cfg.fast_tokenizer, cfg.fast, batch["actions"])
+    return ntp_loss(p["language"], cfg.language, *prefix, ids, fmask, offset, eos)
 
 
 def check_ids(lm_cfg: language.LanguageConfig, offset: int, vocab: int, eos_id: int) -> None:
@@ -97,8 +135,6 @@ def encode_actions(tok: FrozenTokenizer, fast_cfg: Any, actions: jax.Array) -> t
 
     Returns ids [B, M] int32 and mask [B, M] bool; sequences longer than M are truncated.
     """
-    from effvla_jax import fast_tokenizer
-
     B = actions.shape[0]
     M = fast_cfg.max_tokens
 
@@ -229,8 +265,6 @@ _SYNTH: dict[Any, Any] = {}
 
 def synthetic_tokenizer(fast_cfg: Any) -> Any:
     """A FAST tokenizer fitted on `synthetic_chunks` (cached per FastConfig)."""
-    from effvla_jax import fast_tokenizer
-
     if fast_cfg not in _SYNTH:
         _SYNTH[fast_cfg] = fast_tokenizer.fit(synthetic_chunks(fast_cfg), fast_cfg)
     return _SYNTH[fast_cfg]

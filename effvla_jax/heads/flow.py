@@ -10,6 +10,7 @@ Blocks: 'dit' (pi0) = pre-RMSNorm attention + GELU MLP with adaLN-zero modulatio
 zero so every block starts as the identity) and per-head q/k RMSNorm as in the authors' DiT;
 'plain' (pi0-vlminit) = Qwen2 decoder layers (copied from the LM), where the flow time enters
 only through the action encoder. Either way head layer j reads backbone layer L-D+j (KV-share).
+The head interface (heads/common.py) wraps `sample` (act) and `flow_loss` (loss) over the backbone cache.
 
 Params: {'layers': [...], 'action_encoder': {'layer1', 'layer2', 'layer3'}, 'pos_embed' [C, E],
 'action_decoder': mlp2, optional 'state_encoder': mlp2, 'time_mlp': {'linear_1', 'linear_2'} (dit)}.
@@ -20,16 +21,21 @@ K kv heads, D head dim, A action dim, F time features.
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 
 from effvla_jax import language
-from effvla_jax.heads.common import (HeadConfig, Params, check_kv, head_lm_cfg, head_positions, kvshare_mask,
-                                     mlp2, mlp2_init, timestep_features)
-from effvla_jax.nn import dense, dense_init, rms_norm
+from effvla_jax.heads.common import (HeadConfig, Params, PolicyLike, Prefix, backbone_kv, check_kv, head_lm_cfg,
+                                     head_positions, head_proprio, kvshare_mask, mlp2, mlp2_init,
+                                     timestep_features)
 from effvla_jax.heads.kvshare import cond_tokens, select_kv
+from effvla_jax.nn import dense, dense_init, rms_norm
 
 KV = tuple[jax.Array, jax.Array]
+
+PROPRIO_IN_PREFIX = False   # the proprio token is a head token, before the action tokens
 
 
 # ----------------------------------------------------------------------------- init
@@ -54,8 +60,9 @@ def init_dit_layer(key: jax.Array, hcfg: HeadConfig, lm_cfg: language.LanguageCo
     }
 
 
-def init(key: jax.Array, hcfg: HeadConfig, lm_cfg: language.LanguageConfig, chunk: int,
-         action_dim: int, proprio_dim: int, dtype=jnp.float32) -> Params:
+def init(key: jax.Array, cfg: PolicyLike, dtype: Any = jnp.float32) -> Params:
+    hcfg, lm_cfg = cfg.head, cfg.language
+    chunk, action_dim, proprio_dim = cfg.chunk, cfg.action_dim, cfg.proprio_dim
     if hcfg.kind != "flow":
         raise ValueError(f"heads.flow.init: HeadConfig.kind is {hcfg.kind!r}, expected 'flow'")
     if hcfg.depth > lm_cfg.num_layers:
@@ -174,13 +181,13 @@ def sample_time(key: jax.Array, hcfg: HeadConfig, batch: int) -> jax.Array:
     return 1.0 - hcfg.noise_s * b
 
 
-def loss(params: Params, hcfg: HeadConfig, lm_cfg: language.LanguageConfig, kv: tuple[KV, ...],
-         prefix_valid: jax.Array, actions: jax.Array, key: jax.Array,
-         proprio: jax.Array | None = None) -> tuple[jax.Array, dict]:
-    """Rectified-flow MSE between the predicted and the target velocity."""
+def flow_loss(params: Params, hcfg: HeadConfig, lm_cfg: language.LanguageConfig, kv: tuple[KV, ...],
+              prefix_valid: jax.Array, actions: jax.Array, key: jax.Array,
+              proprio: jax.Array | None = None) -> tuple[jax.Array, dict]:
+    """Rectified-flow MSE between the predicted and the target velocity (head params, backbone cache)."""
     C, kv_sel, cond, positions, mask = _setup(params, lm_cfg, kv, prefix_valid, proprio)
     if actions.shape[1] != C:
-        raise ValueError(f"heads.flow.loss: actions have {actions.shape[1]} steps, head predicts {C}")
+        raise ValueError(f"heads.flow.flow_loss: actions have {actions.shape[1]} steps, head predicts {C}")
     k_t, k_n = jax.random.split(key)
     B = actions.shape[0]
     a = actions.astype(jnp.float32)
@@ -207,3 +214,17 @@ def sample(params: Params, hcfg: HeadConfig, lm_cfg: language.LanguageConfig, kv
 
     # A loop, not unrolled: one compiled body (compile time), same arithmetic.
     return jax.lax.fori_loop(0, hcfg.passes, step, x)
+
+
+# ----------------------------------------------------------------------------- the head interface
+
+def act(p: Params, cfg: PolicyLike, prefix: Prefix, obs: dict, key: jax.Array) -> tuple[jax.Array, dict]:
+    kv = backbone_kv(p["language"], cfg.language, prefix)
+    return sample(p["head"], cfg.head, cfg.language, kv, prefix.valid, key, cfg.action_dim,
+                  head_proprio(cfg, obs)), {}
+
+
+def loss(p: Params, cfg: PolicyLike, prefix: Prefix, batch: dict, key: jax.Array) -> tuple[jax.Array, dict]:
+    kv = backbone_kv(p["language"], cfg.language, prefix)
+    return flow_loss(p["head"], cfg.head, cfg.language, kv, prefix.valid, batch["actions"], key,
+                     head_proprio(cfg, batch))

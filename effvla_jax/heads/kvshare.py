@@ -19,19 +19,24 @@ K kv heads, D head dim, A action dim.
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 
 from effvla_jax import language
-from effvla_jax.heads.common import (HeadConfig, Params, check_kv, head_lm_cfg, head_positions,
-                                     kvshare_mask, mlp2, mlp2_init)
+from effvla_jax.heads.common import (HeadConfig, Params, PolicyLike, Prefix, backbone_kv, check_kv,
+                                     head_lm_cfg, head_positions, head_proprio, kvshare_mask, l1_loss, mlp2,
+                                     mlp2_init)
 
 KV = tuple[jax.Array, jax.Array]
 
+PROPRIO_IN_PREFIX = False   # the proprio token is a head token, before the action queries
 
-def init(key: jax.Array, hcfg: HeadConfig, lm_cfg: language.LanguageConfig, chunk: int,
-         action_dim: int, proprio_dim: int, dtype=jnp.float32) -> Params:
+
+def init(key: jax.Array, cfg: PolicyLike, dtype: Any = jnp.float32) -> Params:
     """Random head (the OFT-TF control); VLM-init replaces 'layers' afterwards."""
+    hcfg, lm_cfg = cfg.head, cfg.language
     if hcfg.kind != "kvshare":
         raise ValueError(f"heads.kvshare.init: HeadConfig.kind is {hcfg.kind!r}, expected 'kvshare'")
     if hcfg.depth > lm_cfg.num_layers:
@@ -41,12 +46,24 @@ def init(key: jax.Array, hcfg: HeadConfig, lm_cfg: language.LanguageConfig, chun
     k_layers, k_q, k_dec, k_state = jax.random.split(key, 4)
     params: Params = {
         "layers": [language.init_layer(k, lm_cfg, dtype) for k in jax.random.split(k_layers, hcfg.depth)],
-        "action_queries": (0.02 * jax.random.normal(k_q, (chunk, E), jnp.float32)).astype(dtype),
-        "action_decoder": mlp2_init(k_dec, E, hcfg.decoder_hidden, action_dim, dtype),
+        "action_queries": (0.02 * jax.random.normal(k_q, (cfg.chunk, E), jnp.float32)).astype(dtype),
+        "action_decoder": mlp2_init(k_dec, E, hcfg.decoder_hidden, cfg.action_dim, dtype),
     }
-    if proprio_dim:
-        params["state_encoder"] = mlp2_init(k_state, proprio_dim, hcfg.decoder_hidden, E, dtype)
+    if cfg.proprio_dim:
+        params["state_encoder"] = mlp2_init(k_state, cfg.proprio_dim, hcfg.decoder_hidden, E, dtype)
     return params
+
+
+def act(p: Params, cfg: PolicyLike, prefix: Prefix, obs: dict, key: jax.Array) -> tuple[jax.Array, dict]:
+    kv = backbone_kv(p["language"], cfg.language, prefix)
+    return apply(p["head"], cfg.head, cfg.language, kv, prefix.valid, head_proprio(cfg, obs)), {}
+
+
+def loss(p: Params, cfg: PolicyLike, prefix: Prefix, batch: dict, key: jax.Array) -> tuple[jax.Array, dict]:
+    kv = backbone_kv(p["language"], cfg.language, prefix)
+    pred = apply(p["head"], cfg.head, cfg.language, kv, prefix.valid, head_proprio(cfg, batch))
+    val = l1_loss(pred, batch["actions"])
+    return val, {"l1": val}
 
 
 def select_kv(kv: tuple[KV, ...], depth: int) -> tuple[KV, ...]:

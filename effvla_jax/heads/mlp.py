@@ -2,7 +2,8 @@
 
 The policy appends `chunk` learned action-query embeddings to the LM input (after the prefix,
 bidirectional among themselves, seeing every valid prefix token); the LM's final hidden state at
-query c is mapped by the MLP-ResNet (OpenVLA-OFT's layout) to action step c.
+query c is mapped by the MLP-ResNet (OpenVLA-OFT's layout) to action step c. The head runs the LM itself
+(`forward`), so it takes the full param tree.
 
 Params: {'action_queries': [C, E], 'mlp_resnet': {'layer_norm1', 'fc1', 'blocks': [{'norm', 'fc'}],
 'layer_norm2', 'fc2'}, optional 'state_encoder'} (LayerNorms {'weight', 'bias'}).
@@ -12,11 +13,16 @@ Axis legend: B batch, C chunk steps (one query each), E LM hidden, W MLP width, 
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 
-from effvla_jax.heads.common import HeadConfig, Params, mlp2_init
+from effvla_jax import language
+from effvla_jax.heads.common import HeadConfig, Params, PolicyLike, Prefix, l1_loss, mlp2_init
 from effvla_jax.nn import dense, dense_init, layer_norm
+
+PROPRIO_IN_PREFIX = True    # the proprio token is an LM prefix token (its state_encoder lives here)
 
 
 def _ln_init(n: int, dtype) -> Params:
@@ -26,9 +32,9 @@ def _ln_init(n: int, dtype) -> Params:
 LN_EPS = 1e-5   # torch.nn.LayerNorm's default, as the authors' MLP-ResNet uses
 
 
-def init(key: jax.Array, hcfg: HeadConfig, hidden: int, chunk: int, action_dim: int,
-         proprio_dim: int, dtype=jnp.float32) -> Params:
-    """Random OFT head. `hidden` is the LM hidden size (the MLP reads LM hidden states)."""
+def init(key: jax.Array, cfg: PolicyLike, dtype: Any = jnp.float32) -> Params:
+    """Random OFT head; the MLP reads LM hidden states, so its input width is the LM hidden size."""
+    hcfg, hidden, chunk = cfg.head, cfg.language.hidden_size, cfg.chunk
     if hcfg.kind != "mlp":
         raise ValueError(f"heads.mlp.init: HeadConfig.kind is {hcfg.kind!r}, expected 'mlp'")
     W, n = hcfg.mlp_hidden, hcfg.mlp_blocks
@@ -41,11 +47,11 @@ def init(key: jax.Array, hcfg: HeadConfig, hidden: int, chunk: int, action_dim: 
             "blocks": [{"norm": _ln_init(W, dtype), "fc": dense_init(ks[4 + i], W, W, dtype)}
                        for i in range(n)],
             "layer_norm2": _ln_init(W, dtype),
-            "fc2": dense_init(ks[2], W, action_dim, dtype),
+            "fc2": dense_init(ks[2], W, cfg.action_dim, dtype),
         },
     }
-    if proprio_dim:
-        params["state_encoder"] = mlp2_init(ks[3], proprio_dim, hcfg.decoder_hidden, hidden, dtype)
+    if cfg.proprio_dim:
+        params["state_encoder"] = mlp2_init(ks[3], cfg.proprio_dim, hcfg.decoder_hidden, hidden, dtype)
     return params
 
 
@@ -64,10 +70,29 @@ def apply(params: Params, hidden_at_queries: jax.Array) -> jax.Array:
     return dense(p["fc2"], layer_norm(p["layer_norm2"], x, LN_EPS))
 
 
-def l1_loss(pred: jax.Array, actions: jax.Array) -> jax.Array:
-    if pred.shape != actions.shape:
-        raise ValueError(f"l1_loss: prediction {pred.shape} vs target {actions.shape}")
-    return jnp.mean(jnp.abs(pred.astype(jnp.float32) - actions.astype(jnp.float32)))
+def forward(p: Params, cfg: PolicyLike, prefix: Prefix) -> jax.Array:
+    """LM over [prefix, action queries] -> chunk [B, C, A] fp32; queries see the valid prefix and each other."""
+    embeds, positions, valid = prefix
+    B, P, _ = embeds.shape
+    C = cfg.chunk
+    q = query_embeds(p["head"], B).astype(embeds.dtype)
+    x = jnp.concatenate([embeds, q], axis=1)
+    v = jnp.concatenate([valid, jnp.ones((B, C), bool)], axis=1)
+    n_valid = jnp.sum(valid.astype(jnp.int32), axis=1)
+    pos = jnp.concatenate([positions, n_valid[:, None] + jnp.arange(C)[None]], axis=1)
+    is_q = jnp.arange(P + C) >= P
+    mask = language.attention_mask(v, v, causal=True) | (is_q[:, None] & is_q[None, :])[None]
+    hidden, _ = language.forward(p["language"], cfg.language, x, pos, mask)
+    return apply(p["head"], hidden[:, P:]).astype(jnp.float32)
+
+
+def act(p: Params, cfg: PolicyLike, prefix: Prefix, obs: dict, key: jax.Array) -> tuple[jax.Array, dict]:
+    return forward(p, cfg, prefix), {}
+
+
+def loss(p: Params, cfg: PolicyLike, prefix: Prefix, batch: dict, key: jax.Array) -> tuple[jax.Array, dict]:
+    val = l1_loss(forward(p, cfg, prefix), batch["actions"])
+    return val, {"l1": val}
 
 
 def param_count(hcfg: HeadConfig, hidden: int, chunk: int, action_dim: int) -> int:

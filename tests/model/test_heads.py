@@ -50,8 +50,7 @@ def _tiny(sub):
 def _head(sub, key=1):
     cfg = _tiny(sub)
     mod = {"kvshare": kvshare, "flow": flow}[cfg.head.kind]
-    shapes = jax.eval_shape(lambda k: mod.init(k, cfg.head, cfg.language, cfg.chunk, cfg.action_dim,
-                                               cfg.proprio_dim), KEY(0))
+    shapes = jax.eval_shape(lambda k: mod.init(k, cfg), KEY(0))
     return np_params(shapes, key)
 
 
@@ -149,7 +148,7 @@ def test_flow_conventions_with_oracle_velocity(monkeypatch):
     target = jax.random.uniform(KEY(4), (B, cfg.chunk, cfg.action_dim), minval=-1, maxval=1)
     oracle = lambda p, h, l, kvs, x_t, t, *a: (target - x_t) / (1.0 - t[:, None, None])
     monkeypatch.setattr(flow, "velocity", oracle)
-    val, m = jit(lambda h: flow.loss(h, cfg.head, lm, kv, valid, target, KEY(5)))(head)
+    val, m = jit(lambda h: flow.flow_loss(h, cfg.head, lm, kv, valid, target, KEY(5)))(head)
     assert float(val) < 1e-6
     out = jit(lambda h: flow.sample(h, cfg.head, lm, kv, valid, KEY(6), cfg.action_dim))(head)
     np.testing.assert_allclose(np.asarray(out), np.asarray(target), atol=1e-5)
@@ -305,7 +304,7 @@ def test_overfit_flow():
     cfg, lm, head, valid, kv = _flow_setup("pi0")
     acts = _targets(cfg)
     proprio = jnp.zeros((B, cfg.proprio_dim))
-    loss_fn = lambda h, k: flow.loss(h, cfg.head, lm, kv, valid, acts, k, proprio)
+    loss_fn = lambda h, k: flow.flow_loss(h, cfg.head, lm, kv, valid, acts, k, proprio)
     first, last, head = _fit(loss_fn, head, 300, 3e-3)
     assert last < 0.2 * first, (first, last)
     out = jit(lambda h: flow.sample(h, cfg.head, lm, kv, valid, KEY(0), cfg.action_dim, proprio))(head)
