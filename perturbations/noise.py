@@ -15,7 +15,10 @@ Differences from the reference, on purpose: the random draws (blur angle, fog fr
 from the episode's key, so a world's corruption is the same in every frame and the same for the same key
 (the reference draws anew every frame); the glass shuffle moves every pixel by its own random offset at
 once (the reference swaps pixel pairs one after another); results are rounded, not truncated, to uint8.
-Parameters are in pixels of the rendered image, as in the reference.
+Strength is defined at the reference's 256 px agentview render, whatever the render size: the tables are
+its pixels at 256 px, so an image of another size is resampled to 256 px wide (bilinear), corrupted
+there, and resampled back (area), as the reference's corrupted 256 px image resized for a policy would
+be. At 256 px nothing is resampled.
 
 Levels: each corruption's 10 severities spread over the 5 levels, level L -> severity 2L-1 or 2L; the
 corruption is drawn uniformly per world. `apply(images, params)` is the `BatchedEnv(image_transform=)`.
@@ -43,6 +46,7 @@ FOG = np.array([(0.5, 3.0), (1.0, 2.8), (1.5, 2.5), (2.0, 2.2), (2.5, 2.0), (3.0
 GLASS = np.array([(0.5, 1, 3), (0.7, 1, 3), (0.9, 2, 3), (1.0, 2, 2), (1.1, 3, 2), (1.3, 3, 2), (1.5, 4, 2),
                   (1.8, 4, 2), (2.2, 5, 1), (2.5, 5, 1)], np.float32)                 # (sigma, max_delta, iterations)
 FOG_MAP = 256
+REFERENCE_SIZE = 256   # px: the render width the severity tables are defined at (LIBERO-Plus's agentview)
 
 
 def _zoom_table() -> tuple[np.ndarray, np.ndarray]:
@@ -189,13 +193,33 @@ def glass_blur(x: jax.Array, sigma, max_delta, iterations, key: jax.Array) -> ja
 
 # -- one image, picked by (kind, severity) ---------------------------------------------------------
 
+def reference_shape(h: int, w: int) -> tuple[int, int]:
+    """(H, W) of an h x w image resampled to the tables' REFERENCE_SIZE width."""
+    return max(1, round(h * REFERENCE_SIZE / w)), REFERENCE_SIZE
+
+
 def corrupt(image: jax.Array, kind, severity, seed) -> jax.Array:
     """uint8 [H, W, 3] -> uint8: corruption `kind` (index into CORRUPTIONS; 0 = none, bit-exact) at
-    `severity` 1..10, random draws from `seed` (uint32)."""
-    kind, sev = jnp.asarray(kind, jnp.int32), jnp.clip(jnp.asarray(severity, jnp.int32), 1, SEVERITIES)
+    `severity` 1..10 as on a 256 px wide render (other sizes are resampled there and back), random
+    draws from `seed` (uint32)."""
+    kind = jnp.asarray(kind, jnp.int32)
+    x = image.astype(jnp.float32) / 255.0
+    h, w = image.shape[:2]
+    ref = reference_shape(h, w)
+    if (h, w) != ref:
+        x = jax.image.resize(x, ref + image.shape[2:], "linear", antialias=False)
+    y = _corrupt_float(x, kind, severity, seed)
+    if (h, w) != ref:
+        y = jax.image.resize(y, image.shape, "linear", antialias=True)   # area-like when shrinking
+    out = jnp.round(jnp.clip(y, 0.0, 1.0) * 255.0).astype(jnp.uint8)
+    return jnp.where(kind == 0, image, out)
+
+
+def _corrupt_float(x: jax.Array, kind: jax.Array, severity, seed) -> jax.Array:
+    """The corruption on a float image in [0, 1] at the tables' own pixels."""
+    sev = jnp.clip(jnp.asarray(severity, jnp.int32), 1, SEVERITIES)
     key = jax.random.PRNGKey(jnp.asarray(seed, jnp.uint32))
     k_angle, k_fog, k_glass = jax.random.split(key, 3)
-    x = image.astype(jnp.float32) / 255.0
     i = sev - 1
     mo, fo, gl = jnp.asarray(MOTION)[i], jnp.asarray(FOG)[i], jnp.asarray(GLASS)[i]
     branches = [
@@ -206,9 +230,7 @@ def corrupt(image: jax.Array, kind, severity, seed) -> jax.Array:
         lambda x: fog(x, fo[0], fo[1], k_fog),
         lambda x: glass_blur(x, gl[0], gl[1], gl[2], k_glass),
     ]
-    y = jax.lax.switch(jnp.clip(kind, 0, len(branches) - 1), branches, x)
-    out = jnp.round(jnp.clip(y, 0.0, 1.0) * 255.0).astype(jnp.uint8)
-    return jnp.where(kind == 0, image, out)
+    return jax.lax.switch(jnp.clip(kind, 0, len(branches) - 1), branches, x)
 
 
 def apply(images: jax.Array, params: dict) -> jax.Array:

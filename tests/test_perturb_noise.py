@@ -16,9 +16,10 @@ RANDOM = ("motion_blur", "fog", "glass_blur")   # the corruptions that draw from
 
 
 def _synthetic(seed: int, size: int = 128) -> np.ndarray:
-    """A test image with detail at every scale: gratings of several frequencies, flat patches, grain."""
+    """A test image with detail at every scale: gratings of several frequencies, flat patches, grain
+    (the gratings' frequencies in cycles per 128 px, whatever the size)."""
     rng = np.random.default_rng(seed)
-    yy, xx = np.mgrid[0:size, 0:size] / size
+    yy, xx = np.mgrid[0:size, 0:size] / 128
     img = np.zeros((size, size, 3))
     for f in (2, 5, 11, 23, 40):
         for c in range(3):
@@ -46,7 +47,7 @@ _apply = jax.jit(noise.apply)
 def every_severity():
     """Each corruption at severities 1..10 of the same image with seed 11, then the identity and three
     corruptions with another seed: one batch, one compiled call (and its image rotated by 180 degrees)."""
-    img = _synthetic(0)
+    img = _synthetic(0, size=256)   # the tables' own render size: no resampling
     kinds = np.repeat(np.arange(1, len(noise.CORRUPTIONS)), noise.SEVERITIES)
     sevs = np.tile(np.arange(1, noise.SEVERITIES + 1), len(noise.CORRUPTIONS) - 1)
     seeds = np.full(len(kinds), 11)
@@ -87,11 +88,13 @@ def test_gaussian_blur_severities_match_opencv(every_severity):
 def test_high_frequency_energy_falls_with_severity(every_severity, kind):
     hf = np.array([_hf_energy(x) for x in every_severity.out[kind]])
     floor = 2.0   # uint8 rounding alone leaves ~0.6 here
-    # Never rises from one severity to the next (5% slack: the reference's zoom table samples severity 10
-    # more coarsely than 9), and falls from level to level (two severities each) until it hits the floor.
-    assert np.all(hf[1:] <= hf[:-1] * 1.05 + 0.1), hf.round(1)
+    # Never rises from one severity to the next (5% slack; 30% for zoom: the reference's zoom table
+    # alternates factor steps of 0.01 / 0.02 / 0.03, so odd and even severities blur unevenly), and falls
+    # from level to level (two severities each; zoom saturates at levels 4-5) until it hits the floor.
+    slack = 1.3 if kind == "zoom_blur" else 1.05
+    assert np.all(hf[1:] <= hf[:-1] * slack + 0.1), hf.round(1)
     levels = hf.reshape(5, 2).mean(1)
-    assert all(b < a or a < floor for a, b in zip(levels[:-1], levels[1:])), levels.round(1)
+    assert all(b < a * (slack - 0.2) or a < floor for a, b in zip(levels[:-1], levels[1:])), levels.round(1)
     assert hf[0] < _hf_energy(every_severity.img) and hf[-1] < 0.1 * _hf_energy(every_severity.img)
 
 
@@ -105,6 +108,44 @@ def test_fog_contrast_falls_with_severity(every_severity):
     expected = own * (1 / (1 + noise.FOG[:, 0]))          # x -> (x + s haze) m / (m + s), m = 1 here
     assert every_severity.img.max() == 255
     np.testing.assert_allclose(contrast, expected, rtol=0.05)
+
+
+def _area_half(img: np.ndarray) -> np.ndarray:
+    return cv2.resize(img, (img.shape[1] // 2, img.shape[0] // 2), interpolation=cv2.INTER_AREA)
+
+
+@pytest.mark.parametrize("kind", ["gaussian_blur", "motion_blur", "fog", "glass_blur"])
+def test_strength_is_defined_at_256_px(kind):
+    """Corrupting a 128 px render equals corrupting the 256 px render and downscaling it (what the
+    reference's 256 px agentview then a policy's resize gives), up to the corruption's own randomness;
+    unscaled pixel parameters would blur the 128 px image twice as hard."""
+    big = _synthetic(3, size=256)
+    big[:16, :16] = 255             # a flat white patch keeps the image maximum (fog's scale) through the resize
+    small = _area_half(big)
+    params = lambda n: {"kind": jnp.full(n, KIND[kind], jnp.int32), "severity": jnp.full(n, 6, jnp.int32),  # noqa: E731
+                        "seed": jnp.full(n, 7, jnp.uint32)}
+    ref = _area_half(np.asarray(noise.apply(jnp.asarray(big)[None], params(1)))[0]).astype(float)
+    ours = np.asarray(noise.apply(jnp.asarray(small)[None], params(1)))[0].astype(float)
+    err = np.abs(ours - ref).mean()
+    # The old behaviour: the table's pixels applied to the 128 px image as they are.
+    if kind == "gaussian_blur":
+        x = small.astype(np.float32) / 255
+        k = 2 * noise.gaussian_radius(6.0) + 1
+        unscaled = np.round(np.clip(cv2.GaussianBlur(x, (k, k), 6.0, borderType=cv2.BORDER_REPLICATE), 0, 1) * 255)
+        assert np.abs(unscaled - ref).mean() > 2 * err, (err, np.abs(unscaled - ref).mean())
+    bound = {"gaussian_blur": 1.5, "motion_blur": 6.0, "fog": 4.0, "glass_blur": 8.0}[kind]
+    assert err < bound, err
+    assert _hf_energy(ours.astype(np.uint8)) < _hf_energy(small) or kind == "fog"
+
+
+def test_the_tables_apply_unscaled_at_256_px():
+    img = _synthetic(4, size=256).astype(np.float32) / 255
+    out = np.asarray(noise.apply(jnp.asarray(_synthetic(4, size=256))[None],
+                                 {"kind": jnp.array([KIND["gaussian_blur"]]), "severity": jnp.array([4]),
+                                  "seed": jnp.zeros(1, jnp.uint32)}))[0]
+    k = 2 * noise.gaussian_radius(4.0) + 1
+    ref = np.round(np.clip(cv2.GaussianBlur(img, (k, k), 4.0, borderType=cv2.BORDER_REPLICATE), 0, 1) * 255)
+    assert noise.reference_shape(256, 256) == (256, 256) and np.abs(out.astype(int) - ref).max() <= 1
 
 
 def test_level_zero_is_bit_exact_and_seeds_are_deterministic(every_severity):
