@@ -29,7 +29,7 @@ from perturbations import background, base, camera, init, language, layout, ligh
 
 AXES: dict[str, ModuleType] = {"camera": camera, "init": init, "noise": noise, "light": light,
                                "background": background, "layout": layout, "language": language}
-# Axes with variants (init: "true" / "reference" start pose; layout: "both" / "shift" / "distractors").
+# Axes with variants (init: "true" / "reference" start pose; layout: "either" / "both" / "shift" / "distractors").
 MODES: dict[str, tuple[str, ...]] = {"init": init.MODES, "layout": layout.MODES}
 
 
@@ -96,7 +96,7 @@ def env_requirements(axes: Sequence[str], modes: dict[str, str] | None = None) -
     for name in parse_axes(axes):
         if name == "background":
             edits["background_pool"] = True          # the texture pool compiled into the scene once
-        elif name == "layout" and modes.get("layout", "both") != "shift":
+        elif name == "layout" and modes.get("layout", layout.MODES[0]) != "shift":
             edits["distractors"] = max(layout.COUNT)  # parked off the table; a level moves COUNT[level] in
         elif name == "light":
             render["shadows"] = True                 # light_castshadow is only read by a shadow renderer

@@ -8,16 +8,20 @@ has two kinds of layout tasks:
   sampled in the moved regions; what rests on an object or in a fixture moves with it;
 - add n: n = 1..5 objects of LIBERO-Plus's new object set at fixed points of the table.
 Here, per world at reset, from the task's own init state and scene:
-- each group of task objects standing on the table (an object and what rests on it) moves by exactly
-  SHIFT_M[level] (2, 3, 6, 9, 12 cm) in its own random direction. A direction is rejected when it would
-  bring the group's footprints closer than MARGIN to another object, a fixture or the robot (or closer
-  than they already were), or further outside the placement area; after TRIES rejected draws the group
-  stays (`layout.shifted` says which moved). Objects in or on fixtures stay: the env places fixtures per
-  task (body_pos) and they do not move here.
+- each group of task objects standing on the table (an object and what rests on it) moves by its own
+  random offset, uniform in a disk of the reference's radius for the suite and level (`shift_radius`:
+  K cm in libero_spatial and libero_10, 3K in libero_object, 2K in libero_goal, at level K). An offset is
+  rejected when it would bring the group's footprints closer than MARGIN to another object, a fixture or
+  the robot (or closer than they already were), or further outside the placement area; after TRIES
+  rejected draws the group stays (`layout.shifted` says which moved). Objects in or on fixtures stay: the
+  env places fixtures per task (body_pos) and they do not move here (the reference moves fixture regions
+  too).
 - COUNT[level] distractors (a scene built with `SceneEdits(distractors=5)`, mjx_tasks/scene_distractors.py),
   in a random order, go to random free cells of the placement area, clear of every object after the
   shift and of each other, upright with a random yaw (`layout.placed` says which).
-`mode` is "both" (default), "shift" or "distractors", so each kind of reference task can be run alone.
+`mode`: "either" (default) makes each world one kind of reference task or the other, as every reference
+layout task is (a fair coin per world; the reference's layout tasks are ~55% add, ~45% shift), "shift" or
+"distractors" one kind only, "both" both kinds on the same world.
 
 `sample` only draws the key; `resolve(pert, scene, task, init_state)` turns it into this world's
 `qpos_delta` (pure JAX, vmappable) using perturbations/layout_geometry.py's per-scene tables.
@@ -36,15 +40,22 @@ from perturbations.base import SceneInfo, check_level
 from perturbations.layout_geometry import FAR, MARGIN, rect_distance, tables
 
 NAME = "layout"
-SHIFT_M = (0.0, 0.02, 0.03, 0.06, 0.09, 0.12)   # per level, metres
+# The reference's shift radius per level, cm per level K, by suite (its BDDL generator's disks).
+SHIFT_CM_PER_LEVEL = {"libero_spatial": 1.0, "libero_object": 3.0, "libero_goal": 2.0, "libero_10": 1.0}
 COUNT = (0, 1, 2, 3, 4, 5)                      # distractors per level
-MODES = ("both", "shift", "distractors")
+MODES = ("either", "both", "shift", "distractors")
 TRIES = 24                                      # random directions tried per object group
+
+
+def shift_radius(suite: str, level: int) -> float:
+    """Metres: the radius of the disk a group's offset is drawn in at `level` (suites outside the
+    reference's four, e.g. libero_90, take libero_spatial's)."""
+    return 0.01 * SHIFT_CM_PER_LEVEL.get(suite, 1.0) * check_level(level)
 
 
 @dataclass(frozen=True)
 class Layout:
-    mode: str = "both"
+    mode: str = "either"
     NAME: ClassVar[str] = NAME
 
     def __post_init__(self):
@@ -52,16 +63,21 @@ class Layout:
             raise ValueError(f"layout mode must be one of {MODES}, got {self.mode!r}")
 
     def sample(self, key: jax.Array, level: int, scene: SceneInfo) -> dict:
-        """One world: the shift distance, the number of distractors, and the key `resolve` draws from."""
+        """One world: the shift radius, the number of distractors, and the key `resolve` draws from."""
         level = check_level(level)
         count = COUNT[level] if self.mode != "shift" else 0
         have = len(tables(scene).d_names)
         if count > have:
             raise ValueError(f"layout level {level} places {count} distractors; this scene has {have}. Build the env "
                              "with edits=SceneEdits(distractors=5), or use layout.axis('shift')")
-        distance = SHIFT_M[level] if self.mode != "distractors" else 0.0
+        radius = jnp.float32(shift_radius(scene.suite, level) if self.mode != "distractors" and level else 0.0)
+        count = jnp.int32(count)
         raw = jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key
-        return _perturbation(scene, jnp.asarray(raw, jnp.uint32), distance, count)
+        raw = jnp.asarray(raw, jnp.uint32)
+        if self.mode == "either":
+            is_shift = jax.random.bernoulli(jax.random.fold_in(raw, 0x1A70))
+            radius, count = jnp.where(is_shift, radius, 0.0), jnp.where(is_shift, 0, count)
+        return _perturbation(scene, raw, radius, count)
 
     def identity(self, scene: SceneInfo) -> dict:
         return _perturbation(scene, jnp.zeros(2, jnp.uint32), 0.0, 0)
@@ -70,9 +86,9 @@ class Layout:
         return resolve(pert, scene, task, init_state)
 
 
-def _perturbation(scene: SceneInfo, key: jax.Array, distance: float, count: int) -> dict:
+def _perturbation(scene: SceneInfo, key: jax.Array, radius, count) -> dict:
     return {"qpos_delta": jnp.zeros(scene.mj_model.nq, jnp.float32),
-            "layout": {"key": key, "distance": jnp.float32(distance), "count": jnp.int32(count)}}
+            "layout": {"key": key, "radius": jnp.float32(radius), "count": jnp.int32(count)}}
 
 
 def _quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
@@ -97,18 +113,19 @@ def _outside(p: jax.Array, area: jax.Array) -> jax.Array:
                                           p[..., 1] - area[3]]), axis=0), 0.0)
 
 
-def _shifts(key, distance, xy, root, rad, rects, area):
-    """[N, 2] shifts and [N] moved-flags: group by group, the first of TRIES random directions at
-    `distance` that keeps every footprint clear (positions xy are footprint centres)."""
+def _shifts(key, radius, xy, root, rad, rects, area):
+    """[N, 2] shifts and [N] moved-flags: group by group, the first of TRIES random offsets uniform in
+    the disk of `radius` that keeps every footprint clear (positions xy are footprint centres)."""
     n = len(xy)
     angles = jax.random.uniform(key, (n, TRIES), maxval=2 * jnp.pi)
+    lengths = radius * jnp.sqrt(jax.random.uniform(jax.random.fold_in(key, 1), (n, TRIES)))   # area-uniform
     need_pair = jnp.minimum(rad[:, None] + rad[None] + MARGIN, jnp.linalg.norm(xy[:, None] - xy[None], axis=-1))
     need_rect = jnp.minimum(rad[:, None] + MARGIN, rect_distance(xy[:, None], rects[None], jnp))
     out_old = _outside(xy, area)
     shift, moved = jnp.zeros((n, 2), jnp.float32), jnp.zeros(n, bool)
     for j in range(n):
         members = root == j
-        cand = distance * jnp.stack([jnp.cos(angles[j]), jnp.sin(angles[j])], -1)           # [TRIES, 2]
+        cand = lengths[j][:, None] * jnp.stack([jnp.cos(angles[j]), jnp.sin(angles[j])], -1)  # [TRIES, 2]
         pos = xy + jnp.where(members[None, :, None], cand[:, None], shift[None])            # [TRIES, N, 2]
         d_new = jnp.linalg.norm(pos[:, :, None] - pos[:, None], axis=-1)
         cross = members[:, None] & ~members[None]
@@ -118,7 +135,7 @@ def _shifts(key, distance, xy, root, rad, rects, area):
         ok &= jnp.all(jnp.where(members, _outside(pos, area) <= out_old + 1e-6, True), axis=1)
         pick, found = jnp.argmax(ok), jnp.any(ok) & jnp.any(members)
         shift = jnp.where((members & found)[:, None], cand[pick], shift)
-        moved = moved | (members & found & (distance > 0))
+        moved = moved | (members & found & (radius > 0))
     return shift, moved
 
 
@@ -153,7 +170,7 @@ def _distractors(tb, task, key, count, obj_xy, rad):
 def resolve(pert: dict, scene: SceneInfo, task: jax.Array, init_state: jax.Array) -> dict:
     """This world's `qpos_delta` for the layout drawn in `pert` (see the module docstring), given its
     task (position in the scene's tasks) and flattened init state. Adds `layout.shifted` [N] (objects
-    moved by the distance) and `layout.placed` [D] (distractors on the table)."""
+    moved) and `layout.placed` [D] (distractors on the table)."""
     tb = tables(scene)
     lay = pert["layout"]
     k_shift, k_dist = jax.random.split(jnp.asarray(lay["key"], jnp.uint32))
@@ -162,7 +179,7 @@ def resolve(pert: dict, scene: SceneInfo, task: jax.Array, init_state: jax.Array
     quat = q[qadr[:, None] + np.arange(3, 7)]
     centres = q[qadr[:, None] + np.arange(2)] + _rotate_xy(quat, jnp.asarray(tb.obj_center))
     rad = jnp.asarray(tb.radius)[task]
-    shift, moved = _shifts(k_shift, jnp.asarray(lay["distance"], jnp.float32), centres, jnp.asarray(tb.root)[task],
+    shift, moved = _shifts(k_shift, jnp.asarray(lay["radius"], jnp.float32), centres, jnp.asarray(tb.root)[task],
                            rad, jnp.asarray(tb.rects)[task], jnp.asarray(tb.area)[task])
     delta = jnp.zeros_like(q).at[qadr[:, None] + np.arange(2)].set(shift)
     placed = jnp.zeros(len(tb.d_names), bool)
@@ -178,6 +195,7 @@ sample = _DEFAULT.sample
 identity = _DEFAULT.identity
 
 
-def axis(mode: str = "both") -> Layout:
-    """The axis in `mode`: "both", "shift" (task objects only) or "distractors" (added objects only)."""
+def axis(mode: str = "either") -> Layout:
+    """The axis in `mode`: "either" (each world one kind), "both", "shift" (task objects only) or
+    "distractors" (added objects only)."""
     return Layout(mode)

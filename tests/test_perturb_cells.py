@@ -119,14 +119,17 @@ def test_init_cells_are_resolved_against_the_worlds_start_state(grid_scene):
 
 
 def test_layout_cells_shift_objects_and_place_distractors(grid_scene):
-    p = cells.cell("layout", jax.random.PRNGKey(2), 3, grid_scene, [0, 1], [0, 1])
+    p = cells.cell("layout", jax.random.PRNGKey(2), 3, grid_scene, [0, 1], [0, 1], mode="both")
     assert np.asarray(p["layout"]["placed"]).sum(axis=1).tolist() == [layout.COUNT[3]] * 2
     assert np.asarray(p["layout"]["shifted"]).any(axis=1).all()
+    one = cells.cell("layout", jax.random.PRNGKey(2), 3, grid_scene, [0, 1] * 4, list(range(8)))   # default: either
+    placed, shifted = np.asarray(one["layout"]["placed"]).any(axis=1), np.asarray(one["layout"]["shifted"]).any(axis=1)
+    assert not np.any(placed & shifted) and np.all(placed | shifted)
     plain = _scene_info((0, 1))
     with pytest.raises(ValueError, match="distractors"):
         cells.cell("layout", jax.random.PRNGKey(2), 3, plain, [0], [0])
     shift = cells.cell("layout", jax.random.PRNGKey(2), 3, plain, [0], [0], mode="shift")
-    assert np.abs(np.asarray(shift["qpos_delta"])).max() > 0.02
+    assert 0 < np.abs(np.asarray(shift["qpos_delta"])).max() <= layout.shift_radius("libero_spatial", 3) + 1e-6
 
 
 def test_instructions_are_rewritten_only_by_the_language_axis(grid_scene):

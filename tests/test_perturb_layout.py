@@ -20,6 +20,7 @@ from perturbations.layout_geometry import tables
 
 SUITE, TASKS = "libero_spatial", (0, 3, 5, 7)   # on the table, stacked on an object, on the ramekin, on the stove
 EDITS = scene_lib.SceneEdits(distractors=5)
+BOTH = layout.axis("both")   # both kinds on every world: what most checks here need
 
 
 def _scene_info(suite: str, tasks: tuple[int, ...], edits) -> base.SceneInfo:
@@ -116,6 +117,24 @@ def test_level_zero_is_the_identity_and_keys_are_deterministic(scene, states, re
     assert set(layout.identity(scene)) == set(layout.sample(jax.random.PRNGKey(0), 3, scene))
 
 
+def test_reference_radii_and_one_kind_per_world_by_default(scene):
+    """Shift radii are the reference's per suite (K, 3K, 2K, K cm at level K); the default mode makes every
+    world one kind of layout task, shifted or given distractors, never both, about half each."""
+    assert [layout.shift_radius(s, 4) for s in ("libero_spatial", "libero_object", "libero_goal", "libero_10")] \
+        == pytest.approx([0.04, 0.12, 0.08, 0.04])
+    keys = jax.random.split(jax.random.PRNGKey(3), 400)
+    for level in (1, 5):
+        lay = jax.vmap(lambda k: layout.sample(k, level, scene))(keys)["layout"]
+        radius, count = np.asarray(lay["radius"]), np.asarray(lay["count"])
+        shift = radius > 0
+        assert np.all(shift != (count > 0))                          # exactly one kind per world
+        assert np.all(radius[shift] == np.float32(layout.shift_radius(SUITE, level)))
+        assert np.all(count[~shift] == layout.COUNT[level])
+        assert 0.4 < shift.mean() < 0.6, shift.mean()
+    both = BOTH.sample(keys[0], 2, scene)["layout"]
+    assert float(both["radius"]) > 0 and int(both["count"]) == 2
+
+
 def test_objects_move_by_the_level_distance(scene, states, resolve):
     tb = tables(scene)
     qadr = tb.obj_qadr
@@ -123,14 +142,14 @@ def test_objects_move_by_the_level_distance(scene, states, resolve):
     for level in range(1, 6):
         for ti in range(len(TASKS)):
             for e in (0, 17):
-                p = resolve(layout.sample(jax.random.PRNGKey(10 * level + e + ti), level, scene), ti, states[ti, e])
+                p = resolve(BOTH.sample(jax.random.PRNGKey(10 * level + e + ti), level, scene), ti, states[ti, e])
                 delta = np.asarray(p["qpos_delta"])
                 moved = np.asarray(p["layout"]["shifted"])
                 root = tb.root[ti]
                 for i, a in enumerate(qadr):
                     dist = np.linalg.norm(delta[a:a + 2])
                     if moved[i]:
-                        assert abs(dist - layout.SHIFT_M[level]) < 1e-6
+                        assert 0 < dist <= layout.shift_radius(SUITE, level) + 1e-6
                         np.testing.assert_array_equal(delta[a:a + 2], delta[qadr[root[i]]:qadr[root[i]] + 2])
                     else:
                         assert dist == 0
@@ -155,7 +174,7 @@ def test_no_penetration_at_reset_and_stable_after_settling(scene, states, resolv
     d_bodies = [int(m.jnt_bodyid[j]) for j in scene_distractors.joints(m)]
     for ti in range(len(TASKS)):
         e = (11 * level + 3 * ti) % states.shape[1]
-        p = resolve(layout.sample(jax.random.PRNGKey(100 * level + ti), level, scene), ti, states[ti, e])
+        p = resolve(BOTH.sample(jax.random.PRNGKey(100 * level + ti), level, scene), ti, states[ti, e])
         delta = np.asarray(p["qpos_delta"], np.float64)
         placed = np.asarray(p["layout"]["placed"])
         assert placed.sum() == layout.COUNT[level], placed
@@ -201,7 +220,7 @@ def test_goal_objects_stay_on_the_table(scene, states, resolve):
     for ti, spec in enumerate(scene.task_specs):
         goal = {p[k] for p in spec["predicates"] for k in ("item", "support") if k in p}
         for e in range(0, 50, 10):
-            p = resolve(layout.sample(jax.random.PRNGKey(e + ti), 5, scene), ti, states[ti, e])
+            p = resolve(BOTH.sample(jax.random.PRNGKey(e + ti), 5, scene), ti, states[ti, e])
             q0 = states[ti, e, 1:1 + m.nq]
             q = q0 + np.asarray(p["qpos_delta"])
             for body in goal:
@@ -264,12 +283,12 @@ def test_a_floor_scene_of_libero_object_shifts_and_places_without_penetration():
     sc = _scene_info("libero_object", (0,), EDITS)
     tb = tables(sc)
     st = scene_distractors.pad_states(np.load(paths.task_dir("libero_object") / "00_init.npy"), sc.mj_model)
-    p = layout.resolve(layout.sample(jax.random.PRNGKey(5), 5, sc), sc, 0, st[0])
+    p = layout.resolve(BOTH.sample(jax.random.PRNGKey(5), 5, sc), sc, 0, st[0])
     delta = np.asarray(p["qpos_delta"], np.float64)
     assert np.asarray(p["layout"]["placed"]).sum() == layout.COUNT[5]
     assert np.asarray(p["layout"]["shifted"]).all()
     for a in tb.obj_qadr:
-        assert abs(np.linalg.norm(delta[a:a + 2]) - layout.SHIFT_M[5]) < 1e-6
+        assert 0 < np.linalg.norm(delta[a:a + 2]) <= layout.shift_radius("libero_object", 5) + 1e-6
     base_env, env = _cpu(sc, 0, st[0]), _cpu(sc, 0, st[0] + np.r_[0, delta, np.zeros(sc.mj_model.nv)])
     before, after = _penetration(sc.mj_model, base_env.data), _penetration(sc.mj_model, env.data)
     for pair, dist in after.items():
