@@ -106,7 +106,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
 def resolve_grid(a: argparse.Namespace, gpu: bool) -> dict:
     """The grid from the flags, validated (ValueError with a clear message on bad input)."""
     from mjx_tasks import grid
-    from mjx_tasks.suites import EVAL_SUITES, get_suite, parse_tasks
+    from mjx_tasks.assets.suites import EVAL_SUITES, get_suite, parse_tasks
     from perturbations import cells as pcells
 
     explicit = any(x is not None for x in (a.suites, a.suite, a.axes, a.tasks, a.episodes, a.episodes_per_cell))
@@ -286,7 +286,7 @@ def _label(text: str) -> str:
 def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
     """`runtimes`: cache of scene envs / compiled programs reused across calls in one process (tests)."""
     argv = sys.argv[1:] if argv is None else argv
-    from mjx_tasks.paths import enable_jax_cache
+    from mjx_tasks.assets.paths import enable_jax_cache
 
     enable_jax_cache()
     if argv and argv[0] == "latency":
@@ -319,7 +319,7 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
     if a.rerun is not None and not a.rerun.endswith(".rrd"):
         raise SystemExit(f"eval.py: --rerun wants a PATH.rrd, got {a.rerun!r}")
     from mjx_tasks import engine, grid, tables
-    from mjx_tasks.paths import git_commit
+    from mjx_tasks.assets.paths import git_commit
 
     name = a.name or default_run_name(g, a.policy, a.seed)
     store = grid.ResultStore(Path(a.runs_dir) / name)

@@ -16,4 +16,4 @@ python -m pip install --disable-pip-version-check -q --no-deps -r requirements.l
 python -m pip install --disable-pip-version-check -q --no-deps -e .
 # The scene cache: the 40 tasks of the four evaluation suites exported from the LIBERO assets (~2 min once;
 # tasks already exported are skipped). Compact scene bundles are built on first use.
-python -m mjx_tasks.export
+python -m mjx_tasks.assets.export

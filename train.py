@@ -41,7 +41,7 @@ import numpy as np
 from effvla_jax import checkpoint, optim, policy, scales
 from effvla_jax import train_step as TS
 from effvla_jax.train_data import ActionNorm, Batcher, obs_meta
-from mjx_tasks import paths
+from mjx_tasks.assets import paths
 
 PEAK_BF16_TFLOPS = {"H100": 989.4, "H200": 989.4, "H800": 989.4, "A100": 312.0, "L40S": 362.0, "RTX 5090": 209.5}
 
@@ -320,7 +320,7 @@ def train(a: argparse.Namespace) -> dict:
         import rerun as rr
         rr.init("effvla_train", spawn=False)
         rr.save(a.rerun)
-    from mjx_tasks.progress import Progress
+    from mjx_tasks.assets.progress import Progress
 
     bar = None if a.quiet else Progress(total - start_step, desc="train", unit="step")
     t_start = time.perf_counter()
@@ -606,7 +606,7 @@ def record_success(argv: list[str]) -> dict:
 
 def main(argv: list[str] | None = None) -> Any:
     argv = sys.argv[1:] if argv is None else argv
-    from mjx_tasks.paths import enable_jax_cache
+    from mjx_tasks.assets.paths import enable_jax_cache
 
     enable_jax_cache()
     if argv and argv[0] == "demos":

@@ -28,7 +28,8 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from mjx_tasks import cpu_reference, paths, scene  # noqa: E402
+from mjx_tasks import cpu_reference  # noqa: E402
+from mjx_tasks.assets import paths, scene  # noqa: E402
 from mjx_tasks.batched import BatchedEnv, RenderConfig  # noqa: E402
 from mjx_tasks.env import EnvConfig, LiberoEnv  # noqa: E402
 
@@ -97,10 +98,10 @@ def bench_worlds(n: int, steps: int, resolution: int, modes: list[str], suite: s
 
 def cpu_process_rate(suite: str, steps: int) -> float:
     """One CPU MuJoCo process, robosuite's execution model (numpy OSC), same bundle and task 0 init 0."""
-    from mjx_tasks import paths
-    from mjx_tasks.env import _load_task
+    from mjx_tasks.assets import paths
+    from mjx_tasks.assets.tasks import load_task
 
-    spec = _load_task(suite, 0)
+    spec = load_task(suite, 0)
     model = scene.load_model(spec["scene"])
     init = np.load(paths.task_dir(suite) / "00_init.npy")[0]
     return cpu_reference.steps_per_second(model, scene.robot_spec(spec["scene"]), init, steps=steps,

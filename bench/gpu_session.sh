@@ -15,7 +15,7 @@ for part in "$@"; do
     # stage: keep the packs a call carried (under .carry/) in /tmp/carry, which outlives the call while the
     # machine stays warm, so packs can travel over several calls (each carries at most 64 MiB).
     stage) mkdir -p /tmp/carry && cp .carry/*.tar.xz /tmp/carry/ 2>/dev/null; ls /tmp/carry ;;
-    unpack) for p in .carry/*.tar.xz /tmp/carry/*.tar.xz; do [ -f "$p" ] && python -m mjx_tasks.carry unpack "$p"; done
+    unpack) for p in .carry/*.tar.xz /tmp/carry/*.tar.xz; do [ -f "$p" ] && python -m mjx_tasks.assets.carry unpack "$p"; done
             nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader ;;
     env:*) python bench/env_throughput.py --worlds "${part#env:}" --out "$RESULTS/env_throughput.jsonl" ${ENV_FLAGS:-} ;;
     eval) python eval.py --grid libero --suites libero_spatial --policy zero --quiet --out "$RESULTS/eval_default.json" ;;

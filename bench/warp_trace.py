@@ -30,13 +30,14 @@ from mujoco.mjx.third_party import mujoco_warp as mjw  # noqa: E402
 from mujoco.mjx.third_party.mujoco_warp._src import io as mjw_io  # noqa: E402
 from mujoco.mjx.third_party.mujoco_warp._src import warp_util  # noqa: E402
 
-from mjx_tasks import paths, scene  # noqa: E402
-from mjx_tasks.env import EnvConfig, _load_task  # noqa: E402
+from mjx_tasks.assets import paths, scene  # noqa: E402
+from mjx_tasks.assets.tasks import load_task  # noqa: E402
+from mjx_tasks.env import EnvConfig  # noqa: E402
 
 
 def held_state(suite: str, task: int, settle_substeps: int = 300) -> tuple[mujoco.MjModel, mujoco.MjData]:
     """The scene with `task`'s fixtures, its init state 0 settled on CPU MuJoCo, ctrl holding the arm."""
-    spec = _load_task(suite, task)
+    spec = load_task(suite, task)
     m = scene.with_fixture_poses(scene.load_model(spec["scene"], EnvConfig().edits), spec.get("fixture_poses", {}))
     flat = np.load(paths.task_dir(suite) / f"{task:02d}_init.npy")[0]
     d = mujoco.MjData(m)

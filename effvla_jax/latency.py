@@ -263,7 +263,7 @@ def parse_layouts(args: argparse.Namespace) -> list[str]:
 
 def git_commit() -> str:
     """The checkout's commit: $EFFVLA_COMMIT where set (a copy of the tree without .git, e.g. the GPU
-    machine's; as mjx_tasks.paths.git_commit), else git's, else "unknown"."""
+    machine's; as mjx_tasks.assets.paths.git_commit), else git's, else "unknown"."""
     if os.environ.get("EFFVLA_COMMIT"):
         return os.environ["EFFVLA_COMMIT"]
     try:

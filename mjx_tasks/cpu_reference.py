@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from mjx_tasks.scene import with_fixture_poses
+from mjx_tasks.assets.scene import with_fixture_poses
 
 ACTION_DIM = 7
 _ROBOT_KEYS = ("arm_joints", "arm_actuators", "gripper_joints", "gripper_actuators", "eef_site", "init_qpos",
@@ -77,7 +77,7 @@ class CpuOSCEnv:
     """One LIBERO scene stepped on CPU MuJoCo with robosuite's OSC_POSE controller and Panda gripper.
 
     `model` is not modified (with `fixture_poses` a copy is edited). `robot` is the scene's robot.json
-    (`mjx_tasks.export.robot_spec`); `fixture_poses` the task JSON's {"body": {"pos", "quat"}} placements.
+    (`mjx_tasks.assets.export.robot_spec`); `fixture_poses` the task JSON's {"body": {"pos", "quat"}} placements.
     Controller state is public: `goal_pos`, `goal_rot`, `gripper` (robosuite's current_action),
     `nullspace_target`, and `stale` (the next step still sees the reset-time cache).
     """

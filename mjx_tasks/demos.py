@@ -331,11 +331,11 @@ def _open_source(source: str | os.PathLike | ShardWriter):
 # ----------------------------------------------------------------------------- generation
 
 def _scene_groups(suite: str, tasks: list[int]) -> list[list[int]]:
-    from mjx_tasks.env import _load_task
+    from mjx_tasks.assets.tasks import load_task
 
     groups: dict[str, list[int]] = {}
     for t in tasks:
-        groups.setdefault(_load_task(suite, t)["scene"], []).append(t)
+        groups.setdefault(load_task(suite, t)["scene"], []).append(t)
     return list(groups.values())
 
 
@@ -370,7 +370,7 @@ def generate(suite: str, tasks: list[int], episodes: int, writer: ShardWriter, *
     from mjx_tasks import expert
     from mjx_tasks.batched import BatchedEnv, RenderConfig
     from mjx_tasks.env import EnvConfig, LiberoEnv
-    from mjx_tasks.progress import Progress
+    from mjx_tasks.assets.progress import Progress
 
     K = writer.image_every
     for group in _scene_groups(suite, tasks):
@@ -433,7 +433,7 @@ def generate(suite: str, tasks: list[int], episodes: int, writer: ShardWriter, *
 
 def parse_specs(specs: list[str]) -> list[tuple[str, list[int]]]:
     """["SUITE" or "SUITE:TASKS", ...] -> [(suite, task indices), ...]; ValueError names a bad one."""
-    from mjx_tasks.suites import get_suite, parse_tasks
+    from mjx_tasks.assets.suites import get_suite, parse_tasks
 
     jobs = []
     for spec in specs:
@@ -477,7 +477,7 @@ def _report(writer: ShardWriter, stream=sys.stderr) -> None:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    from mjx_tasks.suites import EVAL_SUITES, get_suite, parse_tasks
+    from mjx_tasks.assets.suites import EVAL_SUITES, get_suite, parse_tasks
 
     p = argparse.ArgumentParser(prog="train.py demos", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_tasks import grid as grid_lib
-from mjx_tasks.progress import Progress
+from mjx_tasks.assets.progress import Progress
 from mjx_tasks.rollout import PolicySpec, batch_program, check_batch, over_devices
 
 PolicyFactory = Callable[[Any], PolicySpec]   # LiberoEnv -> PolicySpec (the expert's tables depend on the env)
@@ -53,9 +53,9 @@ def cell_key(seed: int, cell: grid_lib.Cell) -> jax.Array:
 
 
 def _scene_of(suite: str, task: int) -> str:
-    from mjx_tasks.env import _load_task
+    from mjx_tasks.assets.tasks import load_task
 
-    return _load_task(suite, task)["scene"]
+    return load_task(suite, task)["scene"]
 
 
 def _merge(acc: dict, tree: dict, mask: np.ndarray) -> dict:
@@ -120,7 +120,7 @@ class SceneRuntime:
 
 def build_scene(cfg: EngineConfig, suite: str, scene_tasks: tuple[int, ...], worlds_per_device: int,
                 axes: list[str], policy_factory: PolicyFactory) -> SceneRuntime:
-    from mjx_tasks import scene
+    from mjx_tasks.assets import scene
     from mjx_tasks.batched import BatchedEnv, RenderConfig
     from mjx_tasks.env import EnvConfig, LiberoEnv
     from perturbations import base, cells as pcells

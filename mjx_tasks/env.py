@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import json
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -26,9 +25,11 @@ from mujoco import mjx
 
 from mjx_tasks import arm as arm_lib
 from mjx_tasks import controller as osc
-from mjx_tasks import paths, predicates, scene, scene_distractors
+from mjx_tasks import predicates
+from mjx_tasks.assets import paths, scene, scene_distractors
 from mjx_tasks.precision import full_f32
-from mjx_tasks.suites import SETTLE_ACTION, SETTLE_STEPS, get_suite, parse_tasks
+from mjx_tasks.assets.suites import SETTLE_ACTION, SETTLE_STEPS, get_suite, parse_tasks
+from mjx_tasks.assets.tasks import load_task
 
 ACTION_DIM = 7
 # MuJoCo-Warp OverflowType bits that mean lost contacts or constraints: NEFC 1, NJMAX_NNZ 2,
@@ -113,7 +114,7 @@ class LiberoEnv:
         task_ids = list(config.tasks) if config.tasks is not None else parse_tasks(None, suite)
         parse_tasks(",".join(map(str, task_ids)), suite)  # validates the indices
         self.task_ids = tuple(task_ids)
-        self.specs = [_load_task(config.suite, t) for t in task_ids]
+        self.specs = [load_task(config.suite, t) for t in task_ids]
         scenes = {s["scene"] for s in self.specs}
         if len(scenes) != 1:
             raise ValueError(f"tasks {task_ids} of {config.suite} use {len(scenes)} different scenes; an env holds "
@@ -383,16 +384,3 @@ def _static_geom_poses(m: mujoco.MjModel, body_pos: np.ndarray, body_quat: np.nd
     finally:
         m.body_pos[:], m.body_quat[:] = saved
     return np.stack(xpos).astype(np.float32), np.stack(xmat).astype(np.float32)
-
-
-def _load_task(suite: str, index: int) -> dict[str, Any]:
-    p = paths.task_dir(suite) / f"{index:02d}.json"
-    if not p.exists():
-        from mjx_tasks import export
-
-        try:
-            export.export_task(suite, index)
-        except ImportError as e:
-            raise FileNotFoundError(f"{p} is not in the scene cache and the LIBERO packages needed to export it "
-                                    f"are missing ({e}); carry the cache or install the assets") from None
-    return json.loads(p.read_text())

@@ -19,16 +19,17 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from mjx_tasks import cpu_reference, expert, expert_plan, expert_primitives, paths, predicates, scene
-from mjx_tasks.env import _load_task
-from mjx_tasks.suites import SETTLE_ACTION, SETTLE_STEPS, get_suite, parse_tasks
+from mjx_tasks import cpu_reference, expert, expert_plan, expert_primitives, predicates
+from mjx_tasks.assets import paths, scene
+from mjx_tasks.assets.tasks import load_task
+from mjx_tasks.assets.suites import SETTLE_ACTION, SETTLE_STEPS, get_suite, parse_tasks
 
 
 class CpuExpert:
     """One task of a scene: plan tables, a CpuOSCEnv with the task's fixtures, jitted expert and goal steps."""
 
     def __init__(self, suite: str, task: int):
-        self.spec = _load_task(suite, task)
+        self.spec = load_task(suite, task)
         self.suite, self.task = suite, task
         self.model = scene.load_model(self.spec["scene"])
         self.robot = scene.robot_spec(self.spec["scene"])

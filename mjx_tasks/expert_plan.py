@@ -27,7 +27,7 @@ import mujoco
 import numpy as np
 
 from mjx_tasks import expert_geometry as geo
-from mjx_tasks import paths
+from mjx_tasks.assets import paths
 
 NONE, PICK, PULL, PUSH, TWIST, DOOR, INSERT = range(7)
 KIND_NAMES = ("none", "pick", "pull", "push", "twist", "door", "insert")

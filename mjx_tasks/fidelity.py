@@ -11,7 +11,7 @@ so that a difference splits into MJX-warp physics (mjx vs cpu), our scene edits 
 our controller (cpu_raw vs reference). Per step (step 0 = after settling) each run records the EEF (grip site) position, every free
 object's position, the contact of every goal atom that has a contact term, each goal atom and success.
 Fixture poses are drawn by the reference at every reset; the scene cache holds those of a seed-0 reset
-(mjx_tasks/export.py), and the replay checks that the reference drew the same ones (or copies ours in).
+(mjx_tasks/assets/export.py), and the replay checks that the reference drew the same ones (or copies ours in).
 
 Two ways to run it:
   - one shot, on CPU (MJX one world stepped from the host, then the replays):
@@ -47,13 +47,14 @@ import jax
 import mujoco
 import numpy as np
 
-from mjx_tasks import fidelity_floor, paths
+from mjx_tasks import fidelity_floor
+from mjx_tasks.assets import paths
 from mjx_tasks.fidelity_record import Episode, free_bodies
 from mjx_tasks.fidelity_sims import (MjxRunner, ReferenceRunner, body_pose_with_fixtures, raw_model, run_cpu,
                                      runner_for, with_solver)
 from mjx_tasks.fidelity_sources import Recorded, expert_source, probe_factory
 from mjx_tasks.fidelity_trace import EEF_TOL_M, OBJ_TOL_M, ActionSource, Readout, Trace, check_actions, compare
-from mjx_tasks.suites import get_suite, parse_tasks
+from mjx_tasks.assets.suites import get_suite, parse_tasks
 
 
 # ---------------------------------------------------------------------------------------------
@@ -166,10 +167,10 @@ def replay_against(ours: Ours, init_index: int, flat: np.ndarray, actions: np.nd
 @functools.lru_cache(maxsize=8)
 def ours_for(suite: str, task: int, scene_id: str) -> Ours:
     """Our scene model (with the env's default edits), robot and goal spec of a task, from the cache."""
-    from mjx_tasks import scene
-    from mjx_tasks.env import _load_task
+    from mjx_tasks.assets import scene
+    from mjx_tasks.assets.tasks import load_task
 
-    spec = _load_task(suite, task)
+    spec = load_task(suite, task)
     if spec["scene"] != scene_id:
         raise ValueError(f"{suite} task {task} uses scene {spec['scene']} in this cache, the recording {scene_id}")
     model = scene.load_model(scene_id)

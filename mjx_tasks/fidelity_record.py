@@ -243,11 +243,11 @@ def record_scene(suite: str, jobs: Sequence[tuple[int, int]], *, steps: int | No
 
 def scene_groups(suite: str, jobs: Sequence[tuple[int, int]]) -> list[list[tuple[int, int]]]:
     """Jobs grouped by scene (an env holds one scene), in first-seen order."""
-    from mjx_tasks.env import _load_task
+    from mjx_tasks.assets.tasks import load_task
 
     groups: dict[str, list[tuple[int, int]]] = {}
     for job in jobs:
-        groups.setdefault(_load_task(suite, job[0])["scene"], []).append(job)
+        groups.setdefault(load_task(suite, job[0])["scene"], []).append(job)
     return list(groups.values())
 
 

@@ -14,10 +14,11 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from mjx_tasks import paths, predicates
+from mjx_tasks import predicates
+from mjx_tasks.assets import paths
 from mjx_tasks.fidelity_record import free_bodies
 from mjx_tasks.fidelity_trace import ACTION_DIM, ActionSource, Readout, Trace, check_actions, named_id, stack_rows
-from mjx_tasks.suites import SETTLE_ACTION, SETTLE_STEPS
+from mjx_tasks.assets.suites import SETTLE_ACTION, SETTLE_STEPS
 
 
 class MjxRunner:
@@ -126,7 +127,7 @@ class ReferenceRunner:
     """The reference LIBERO `ControlEnv` of one task, reused across replays (each replay resets it)."""
 
     def __init__(self, suite: str, task: int):
-        from mjx_tasks import reference
+        from mjx_tasks.assets import reference
 
         self.suite, self.task = suite, task
         self.env, info = reference.make_env(suite, task)
@@ -140,7 +141,7 @@ class ReferenceRunner:
         """LIBERO's protocol, then `actions`. `expected_body_pose` = (body_pos, body_quat) of our model with
         the task's fixture poses: the reference's must match (fixtures it drew elsewhere are overwritten with
         ours and listed in the trace's extra["fixtures_copied"]; any other body differing is an error)."""
-        from mjx_tasks import reference
+        from mjx_tasks.assets import reference
 
         actions = check_actions(actions)
         e = self.env.env
@@ -193,7 +194,7 @@ def _match_bodies(m: mujoco.MjModel, pos: np.ndarray, quat: np.ndarray, fixtures
 @functools.lru_cache(maxsize=2)
 def raw_model(scene_id: str) -> mujoco.MjModel | None:
     """The scene compiled from its exported XML without our edits (None where only the bundle travelled)."""
-    from mjx_tasks import scene
+    from mjx_tasks.assets import scene
 
     xml = paths.scene_dir() / scene_id / "scene.xml"
     return scene.build_model(xml.read_text(), scene.RAW) if xml.exists() else None

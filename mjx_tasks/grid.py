@@ -23,7 +23,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
-from mjx_tasks.suites import EVAL_SUITES, get_suite, parse_tasks
+from mjx_tasks.assets.suites import EVAL_SUITES, get_suite, parse_tasks
 
 NONE_AXIS = "none"  # the unperturbed cell (plain LIBERO)
 # LIBERO-Plus: 4 suites x 7 axes x 5 levels; 10,030 episodes in the reference, here 70 per cell

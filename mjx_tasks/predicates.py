@@ -1,6 +1,6 @@
 """BDDL goal predicates as JAX over MJX Data, with LIBERO's exact thresholds.
 
-The export compiled each goal atom into a spec (mjx_tasks/export.py); here the specs of all tasks of a
+The export compiled each goal atom into a spec (mjx_tasks/assets/export.py); here the specs of all tasks of a
 batch become one padded table (`GoalTable`), so worlds running different tasks of the same scene are
 evaluated by the same code. Per atom, following LIBERO's object states:
 - on_object(item, support): support.z <= item.z, contact(support, item), |xy(item) - xy(support)| < 3 cm

@@ -15,8 +15,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-# robosuite renders geom groups 1 (visual) and 2; group 0 holds the collision geoms.
-VISUAL_GROUPS = (1, 2)
+from mjx_tasks.assets.meshes import VISUAL_GROUPS
 
 
 class Renderer:

@@ -29,7 +29,7 @@ import numpy as np
 
 from mjx_tasks.batched import BatchedEnv
 from mjx_tasks.env import ACTION_DIM, State
-from mjx_tasks.progress import Progress
+from mjx_tasks.assets.progress import Progress
 
 Policy = Callable[..., Any]
 

@@ -2,7 +2,7 @@
 
 The reference swaps the table texture (`_table_N` variants) or the table and wall style together
 (`_tb_N`). Here the LIBERO asset textures are compiled into the scene once
-(`SceneEdits(background_pool=True)`, mjx_tasks/scene_background.py) and each world picks materials by
+(`SceneEdits(background_pool=True)`, mjx_tasks/assets/scene_background.py) and each world picks materials by
 `geom_matid` of the surface geoms. The reference's levels are measured, not designed, so ours grow with
 how much of the background changes and how far the new texture's mean colour is from the original's:
   level 1  table, a texture from the nearer half of the pool (by mean-colour distance)
@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from mjx_tasks import scene_background
+from mjx_tasks.assets import scene_background
 from perturbations.base import SceneInfo, check_level
 
 NAME = "background"

@@ -110,7 +110,7 @@ def env_requirements(axes: Sequence[str], modes: dict[str, str] | None = None) -
 @functools.lru_cache(maxsize=8)
 def _stored_states(scene: base.SceneInfo) -> np.ndarray:
     """[T, E, 1 + nq + nv] the tasks' stored init states, widened to the scene model (distractors)."""
-    from mjx_tasks import paths, scene_distractors
+    from mjx_tasks.assets import paths, scene_distractors
 
     states = [scene_distractors.pad_states(np.load(paths.task_dir(scene.suite) / f"{t:02d}_init.npy"),
                                            scene.mj_model) for t in scene.task_ids]

@@ -14,7 +14,7 @@ Here, per world at reset, from the task's own init state and scene:
   than they already were), or further outside the placement area; after TRIES rejected draws the group
   stays (`layout.shifted` says which moved). Objects in or on fixtures stay: the env places fixtures per
   task (body_pos) and they do not move here.
-- COUNT[level] distractors (a scene built with `SceneEdits(distractors=5)`, mjx_tasks/scene_distractors.py),
+- COUNT[level] distractors (a scene built with `SceneEdits(distractors=5)`, mjx_tasks/assets/scene_distractors.py),
   in a random order, go to random free cells of the placement area, clear of every object after the
   shift and of each other, upright with a random yaw (`layout.placed` says which).
 `mode` is "both" (default), "shift" or "distractors", so each kind of reference task can be run alone.
@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_tasks import scene_distractors
+from mjx_tasks.assets import scene_distractors
 from perturbations.base import SceneInfo, check_level
 from perturbations.layout_geometry import FAR, MARGIN, rect_distance, tables
 

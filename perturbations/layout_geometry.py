@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from mjx_tasks import paths, scene as scene_lib, scene_distractors
+from mjx_tasks.assets import paths, scene as scene_lib, scene_distractors
 from perturbations.base import SceneInfo
 
 MARGIN = 0.01           # clearance kept between footprints and obstacles (m)

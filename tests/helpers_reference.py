@@ -17,7 +17,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from mjx_tasks import paths, predicates, reference
+from mjx_tasks import predicates
+from mjx_tasks.assets import paths, reference
 
 # One edit: (qpos address, values written there) pairs, applied over a base qpos.
 Edit = tuple[tuple[int, tuple[float, ...]], ...]
@@ -27,7 +28,7 @@ CONTACT_SLOTS = 256  # contact buffers are padded to a multiple of this (fewer r
 def load_task(suite: str, index: int) -> dict[str, Any]:
     path = paths.task_dir(suite) / f"{index:02d}.json"
     if not path.exists():
-        raise FileNotFoundError(f"{path} missing: run `python -m mjx_tasks.export` first")
+        raise FileNotFoundError(f"{path} missing: run `python -m mjx_tasks.assets.export` first")
     return json.loads(path.read_text())
 
 

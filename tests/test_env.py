@@ -14,7 +14,7 @@ from mjx_tasks import cpu_reference
 from mjx_tasks.batched import check_actions
 from mjx_tasks.env import EnvConfig, LiberoEnv, put_warp_model
 from mjx_tasks.rollout import PolicySpec, run_episodes
-from mjx_tasks.suites import SETTLE_ACTION
+from mjx_tasks.assets.suites import SETTLE_ACTION
 
 
 def _cpu(env: LiberoEnv, task: int, init: int) -> cpu_reference.CpuOSCEnv:
@@ -230,7 +230,7 @@ def test_programs_are_the_same_in_every_process():
     import subprocess
     import sys
 
-    from mjx_tasks import paths
+    from mjx_tasks.assets import paths
 
     def run():
         out = subprocess.run([sys.executable, "-c", _LOWER_RESET], capture_output=True, text=True, check=True,

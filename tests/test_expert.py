@@ -330,17 +330,17 @@ _JOINT_KINDS = {"open": (P.PULL,), "close": (P.PUSH, P.DOOR), "turnon": (P.TWIST
 
 
 def test_plans_cover_every_goal_atom_of_the_40_tasks():
-    from mjx_tasks import paths, scene
-    from mjx_tasks.env import _load_task
-    from mjx_tasks.suites import EVAL_SUITES, get_suite
+    from mjx_tasks.assets import paths, scene
+    from mjx_tasks.assets.tasks import load_task
+    from mjx_tasks.assets.suites import EVAL_SUITES, get_suite
 
     built, inserts = 0, 0
     for suite in EVAL_SUITES:
         by_scene = defaultdict(list)
         for t in range(get_suite(suite).num_tasks):
-            by_scene[_load_task(suite, t)["scene"]].append(t)
+            by_scene[load_task(suite, t)["scene"]].append(t)
         for scene_id, tasks in by_scene.items():
-            specs = [_load_task(suite, t) for t in tasks]
+            specs = [load_task(suite, t) for t in tasks]
             flats = np.stack([np.load(paths.task_dir(suite) / f"{t:02d}_init.npy")[0] for t in tasks])
             plan = P.build_plan(scene.load_model(scene_id), scene.robot_spec(scene_id), specs, flats)
             for i, (t, spec) in enumerate(zip(tasks, specs)):

@@ -8,8 +8,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjx_tasks import paths, reference, scene
-from mjx_tasks.export import export_task
+from mjx_tasks.assets import paths, reference, scene
+from mjx_tasks.assets.export import export_task
 
 CASES = [("libero_spatial", 0), ("libero_object", 3), ("libero_goal", 8), ("libero_10", 2)]
 

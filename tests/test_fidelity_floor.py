@@ -11,9 +11,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjx_tasks import fidelity_floor, paths, scene
+from mjx_tasks import fidelity_floor
+from mjx_tasks.assets import paths, scene
 from mjx_tasks.cpu_reference import CpuOSCEnv
-from mjx_tasks.suites import SETTLE_ACTION, SETTLE_STEPS
+from mjx_tasks.assets.suites import SETTLE_ACTION, SETTLE_STEPS
 
 SUITE, TASK, INIT, BOWL = "libero_spatial", 5, 1, "akita_black_bowl_1_main"
 

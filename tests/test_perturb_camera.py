@@ -149,7 +149,7 @@ def sim():
 @pytest.fixture(scope="module")
 def sim_scene():
     """SceneInfo without the simulator (the scene's compiled model only)."""
-    from mjx_tasks import scene
+    from mjx_tasks.assets import scene
 
     m = scene.load_model(_spatial_scene_id())
     return base.SceneInfo(mj_model=m, task_specs=(), instructions=(), arm_qpos_adr=np.arange(7),
@@ -159,7 +159,7 @@ def sim_scene():
 def _spatial_scene_id() -> str:
     import json
 
-    from mjx_tasks import paths
+    from mjx_tasks.assets import paths
 
     return json.loads((paths.task_dir("libero_spatial") / "00.json").read_text())["scene"]
 

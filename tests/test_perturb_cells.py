@@ -7,7 +7,8 @@ import jax
 import numpy as np
 import pytest
 
-from mjx_tasks import scene as scene_lib
+from mjx_tasks.assets import scene as scene_lib
+from mjx_tasks.assets.tasks import scene_info_from_cache
 from mjx_tasks.env import PERTURBATION_KEYS
 from perturbations import base, cells, language, layout, noise
 
@@ -16,7 +17,7 @@ ALL = ("camera", "init", "noise", "light", "background", "layout", "language")
 
 
 def _scene_info(tasks: tuple[int, ...], edits=scene_lib.DEFAULT_EDITS, suite: str = SUITE) -> base.SceneInfo:
-    return base.scene_info_from_cache(suite, tasks, edits)
+    return scene_info_from_cache(suite, tasks, edits)
 
 
 @pytest.fixture(scope="module")

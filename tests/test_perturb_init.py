@@ -130,7 +130,7 @@ def test_a_controller_built_at_the_start_pose_holds_it(scene, env):
     """CPU reference loop (robosuite's semantics): with the controller cache at `reset_qpos` the true start
     holds through settling; in reference mode the same cache drags the reloaded arm (the reference's effect)."""
     from mjx_tasks import cpu_reference
-    from mjx_tasks.suites import SETTLE_ACTION
+    from mjx_tasks.assets.suites import SETTLE_ACTION
 
     adr = np.asarray(scene.arm_qpos_adr)
     for k, (task, e) in enumerate([(0, 0), (1, 3)]):
@@ -197,7 +197,7 @@ def test_the_env_settles_as_robosuite_with_the_controller_built_at_the_start_pos
     """MJX env vs the CPU reference loop (robosuite's semantics, controller cache at `reset_qpos`) on the
     same level-5 worlds: the arm after settling agrees to a few mrad in both modes."""
     from mjx_tasks import cpu_reference
-    from mjx_tasks.suites import SETTLE_ACTION
+    from mjx_tasks.assets.suites import SETTLE_ACTION
 
     pert = _cell(init.axis(mode), scene, env, 5)
     settled = sim["reset"](pert)

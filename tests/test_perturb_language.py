@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_tasks import paths
+from mjx_tasks.assets import paths
 from mjx_tasks.env import PERTURBATION_KEYS
 from perturbations import base, language
 

@@ -13,8 +13,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjx_tasks import cpu_reference, paths, scene as scene_lib, scene_distractors
-from mjx_tasks.suites import SETTLE_ACTION
+from mjx_tasks import cpu_reference
+from mjx_tasks.assets import paths, scene as scene_lib, scene_distractors
+from mjx_tasks.assets.suites import SETTLE_ACTION
+from mjx_tasks.assets.tasks import scene_info_from_cache
 from perturbations import base, layout
 from perturbations.layout_geometry import tables
 
@@ -23,7 +25,7 @@ EDITS = scene_lib.SceneEdits(distractors=5)
 
 
 def _scene_info(suite: str, tasks: tuple[int, ...], edits) -> base.SceneInfo:
-    return base.scene_info_from_cache(suite, tasks, edits)
+    return scene_info_from_cache(suite, tasks, edits)
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjx_tasks import paths, scene, scene_background
+from mjx_tasks.assets import paths, scene, scene_background
 from perturbations import background, base, light
 
 POOL = scene.SceneEdits(background_pool=True)

@@ -1,4 +1,4 @@
-"""Goal predicates (mjx_tasks/predicates.py over the specs compiled by mjx_tasks/export.py) against
+"""Goal predicates (mjx_tasks/predicates.py over the specs compiled by mjx_tasks/assets/export.py) against
 LIBERO's own evaluation, atom by atom, on states constructed in the reference sim (CPU MuJoCo).
 
 Per scene, every goal atom of every task sharing the scene model is moved around its threshold
@@ -17,7 +17,7 @@ import pytest
 
 import helpers_reference as H
 from mjx_tasks import predicates
-from mjx_tasks.suites import EVAL_SUITES, get_suite
+from mjx_tasks.assets.suites import EVAL_SUITES, get_suite
 
 # (suite, tasks sharing one scene model; the env is built for the first). Together they use every
 # goal predicate of the four evaluation suites (checked by test_scenes_cover_every_goal_predicate).

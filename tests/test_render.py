@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from mjx_tasks.render import to_reference_orientation
-from mjx_tasks.suites import SETTLE_ACTION
+from mjx_tasks.assets.suites import SETTLE_ACTION
 
 
 def test_images_shape_dtype_content(spatial_reset):
@@ -20,7 +20,7 @@ def test_images_shape_dtype_content(spatial_reset):
 
 
 def _reference_images():
-    from mjx_tasks import reference
+    from mjx_tasks.assets import reference
 
     try:
         env, info = reference.make_env("libero_spatial", 0, render=True, resolution=128)

@@ -41,7 +41,7 @@ def render(suite: str, task: int, episode: int, resolution: int, seed: int, leve
     import jax
     import jax.numpy as jnp
 
-    from mjx_tasks import scene as scene_lib
+    from mjx_tasks.assets import scene as scene_lib
     from mjx_tasks.batched import BatchedEnv, RenderConfig
     from mjx_tasks.env import EnvConfig, LiberoEnv
     from perturbations import base, cells

@@ -19,8 +19,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def reference_images(suite: str, task: int, init: int, res: int) -> list[np.ndarray]:
-    from mjx_tasks import reference
-    from mjx_tasks.suites import SETTLE_ACTION, SETTLE_STEPS
+    from mjx_tasks.assets import reference
+    from mjx_tasks.assets.suites import SETTLE_ACTION, SETTLE_STEPS
 
     env, info = reference.make_env(suite, task, render=True, resolution=res)
     env.seed(0)

@@ -18,7 +18,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from mjx_tasks.render import VISUAL_GROUPS
+from mjx_tasks.assets.meshes import VISUAL_GROUPS
 
 ROLES = ("table", "wall", "floor")
 POOL_PREFIX = "bgpool"

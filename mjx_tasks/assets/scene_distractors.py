@@ -20,6 +20,8 @@ import xml.etree.ElementTree as ET
 import mujoco
 import numpy as np
 
+from mjx_tasks.assets import meshes
+
 PREFIX = "distractor"
 # Small LIBERO objects that rest stably upright, in the order they are added (varied shapes and
 # colours first). Categories already in a scene are skipped.
@@ -171,8 +173,6 @@ def choose(raw: mujoco.MjModel, n: int) -> list[str]:
 def add(spec: mujoco.MjSpec, raw: mujoco.MjModel, n: int) -> list[str]:
     """Attach `n` parked distractors to `spec` (the scene being edited; `raw` its compiled original).
     Returns their instance names (`distractor<i>_<category>`; bodies `<name>_main`)."""
-    from mjx_tasks import scene
-
     if n < 0:
         raise ValueError(f"distractor count must be >= 0, got {n}")
     if any(mujoco.mj_id2name(raw, mujoco.mjtObj.mjOBJ_BODY, b).startswith(PREFIX) for b in range(1, raw.nbody)):
@@ -184,7 +184,7 @@ def add(spec: mujoco.MjSpec, raw: mujoco.MjModel, n: int) -> list[str]:
         obj = _libero_object(cat, cat)
         xml = _object_xml(obj)
         child, compiled = mujoco.MjSpec.from_string(xml), mujoco.MjModel.from_xml_string(xml)
-        scene._decimate_meshes(child, compiled, FACES)  # the scene's own visual-mesh decimation
+        meshes.decimate_meshes(child, compiled, FACES)  # the scene's own visual-mesh decimation
         _shrink_textures(child, TEXTURE_SIZE)
         quat = libero_quat(obj.rotation, obj.rotation_axis)
         z = floor + rest_height(compiled, 1, quat) + DROP_CLEARANCE

@@ -1,6 +1,6 @@
 """Where the exported LIBERO scene cache lives.
 
-The cache is built once from the LIBERO asset packages (`python -m mjx_tasks.export`) and is all the
+The cache is built once from the LIBERO asset packages (`python -m mjx_tasks.assets.export`) and is all the
 simulator needs at run time, so it can be carried to a machine without those packages.
 """
 from __future__ import annotations
@@ -8,7 +8,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 def cache_root() -> Path:

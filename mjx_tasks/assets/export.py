@@ -6,7 +6,7 @@ task JSON whose BDDL goal is *compiled* into numeric predicate specs by reading 
 objects (region sizes, parent fixtures, contact geoms, articulation thresholds). The JAX predicates
 evaluate those specs, so no LIBERO code is needed at run time.
 
-    python -m mjx_tasks.export --suites libero_spatial,libero_object,libero_goal,libero_10
+    python -m mjx_tasks.assets.export --suites libero_spatial,libero_object,libero_goal,libero_10
 """
 from __future__ import annotations
 
@@ -23,8 +23,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from mjx_tasks import paths, reference
-from mjx_tasks.suites import EVAL_SUITES, get_suite, parse_tasks
+from mjx_tasks.assets import paths, reference
+from mjx_tasks.assets.suites import EVAL_SUITES, get_suite, parse_tasks
 
 EXPORT_VERSION = 3
 

@@ -1,8 +1,8 @@
 """Pack the scene cache of some suites into one compressed file that can travel to a machine without the
 LIBERO asset packages (e.g. the GPU machine, whose calls carry at most 64 MiB), and unpack it there.
 
-    python -m mjx_tasks.carry pack --suites libero_spatial --out .carry/libero_spatial.tar.xz
-    python -m mjx_tasks.carry unpack .carry/libero_spatial.tar.xz
+    python -m mjx_tasks.assets.carry pack --suites libero_spatial --out .carry/libero_spatial.tar.xz
+    python -m mjx_tasks.assets.carry unpack .carry/libero_spatial.tar.xz
 
 A pack holds, per task, its JSON and init states, and per scene its robot.json and compact bundle (MJB
 with the default edits): everything `LiberoEnv` reads. The raw scene XML stays behind.
@@ -16,9 +16,9 @@ import lzma
 import tarfile
 from pathlib import Path
 
-from mjx_tasks import paths, scene
-from mjx_tasks.export import export_task
-from mjx_tasks.suites import get_suite, parse_tasks
+from mjx_tasks.assets import paths, scene
+from mjx_tasks.assets.export import export_task
+from mjx_tasks.assets.suites import get_suite, parse_tasks
 
 
 def pack(suites: list[str], out: Path, edits: scene.SceneEdits = scene.DEFAULT_EDITS) -> dict[str, int]:

@@ -1,0 +1,57 @@
+"""Task specs from the scene cache, and what the perturbation axes read about a scene.
+
+`load_task(suite, index)` is a task's JSON (scene, goal predicates, fixture poses, language) as the export
+wrote it, exported first where the cache lacks it and the LIBERO packages are installed. `SceneInfo` is
+what every LIBERO-Plus axis may read about the scene of an env (perturbations.base.scene_info builds it
+from a LiberoEnv); `scene_info_from_cache` builds the same without an MJX env.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from mjx_tasks.assets import export, paths
+from mjx_tasks.assets import scene as scene_lib
+
+
+def load_task(suite: str, index: int) -> dict[str, Any]:
+    p = paths.task_dir(suite) / f"{index:02d}.json"
+    if not p.exists():
+        try:
+            export.export_task(suite, index)
+        except ImportError as e:
+            raise FileNotFoundError(f"{p} is not in the scene cache and the LIBERO packages needed to export it "
+                                    f"are missing ({e}); carry the cache or install the assets") from None
+    return json.loads(p.read_text())
+
+
+@dataclass(frozen=True, eq=False)
+class SceneInfo:
+    """What axes may read about the env's scene (built once per env by `perturbations.base.scene_info(env)`)."""
+    mj_model: Any                      # mujoco.MjModel of the scene (bundle)
+    task_specs: tuple[dict, ...]       # the env's task JSONs (goal, predicates, fixture poses, language)
+    instructions: tuple[str, ...]
+    arm_qpos_adr: np.ndarray           # [7] qpos addresses of the arm joints
+    nominal_arm_qpos: np.ndarray       # [7]
+    suite: str
+    task_ids: tuple[int, ...]
+
+
+def scene_info_from_cache(suite: str, tasks: tuple[int, ...], edits=None) -> SceneInfo:
+    """The same SceneInfo straight from the scene cache (task JSONs + bundle), without building an MJX env:
+    for drawing and inspecting perturbations on the host (tools, tests)."""
+    tasks = tuple(int(t) for t in tasks)
+    specs = tuple(json.loads((paths.task_dir(suite) / f"{t:02d}.json").read_text()) for t in tasks)
+    scenes = {s["scene"] for s in specs}
+    if len(scenes) != 1:
+        raise ValueError(f"tasks {tasks} of {suite} use {len(scenes)} scenes; a SceneInfo describes one")
+    sid = scenes.pop()
+    m = scene_lib.load_model(sid, scene_lib.DEFAULT_EDITS if edits is None else edits)
+    robot = scene_lib.robot_spec(sid)
+    adr = np.array([m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in robot["arm_joints"]])
+    return SceneInfo(mj_model=m, task_specs=specs, instructions=tuple(s["language"] for s in specs),
+                     arm_qpos_adr=adr, nominal_arm_qpos=np.asarray(robot["init_qpos"]), suite=suite, task_ids=tasks)
