@@ -12,7 +12,7 @@
 Policies: expert (privileged scripted expert), zero, random, ckpt:PATH (an effvla_jax checkpoint),
 SUBSTRATE:SCALE (a randomly initialised effvla_jax substrate, e.g. effvla:sim, for timing a model in the
 loop), package.module:callable (numpy in / numpy out, see mjx_tasks/external_policy.py).
-Observation conventions: --obs-format (mjx_tasks/obs_format.py: orientation, size, proprio layout).
+Observation conventions: --obs-format (mjx_tasks/sim/obs_format.py: orientation, size, proprio layout).
 
 Results go to runs/<name>/ (default name from grid, policy and seed): config.json, cells.jsonl (one line
 per finished cell; re-running the same command resumes and skips finished cells), tables.md (per suite
@@ -75,7 +75,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     pp.add_argument("--policy", default="expert",
                     help="expert | zero | random | ckpt:PATH | SUBSTRATE:SCALE (e.g. effvla:sim) | module:callable")
     pp.add_argument("--obs-format", default=None,
-                    help="image orientation / size / proprio the policy expects (mjx_tasks/obs_format.py): "
+                    help="image orientation / size / proprio the policy expects (mjx_tasks/sim/obs_format.py): "
                          "effvla (default for our models), libero (rot180-224-eef8, default for module:callable), "
                          "libero-256, robosuite, or ORIENT-SIZE[-PROPRIO]")
     pp.add_argument("--replan", type=int, default=None, help="execute this many actions of each chunk, then re-plan")
@@ -181,12 +181,13 @@ def resolve_grid(a: argparse.Namespace, gpu: bool) -> dict:
 
 def policy_factory(name: str, obs_format: str | None, replan: int | None, seed: int):
     """(factory LiberoEnv -> PolicySpec, the obs format used or None, label). Models are loaded once."""
-    from mjx_tasks import obs_format as fmt_lib, rollout
+    from mjx_tasks.sim.policy import random_policy, zero_policy
+    from mjx_tasks.sim import obs_format as fmt_lib
 
     if name in BASIC_POLICIES:
         if obs_format is not None:
             raise ValueError(f"--obs-format applies to image policies, not {name!r}")
-        chunk = 1 if name == "expert" else {"zero": rollout.zero_policy, "random": rollout.random_policy}[name]().chunk
+        chunk = 1 if name == "expert" else {"zero": zero_policy, "random": random_policy}[name]().chunk
         if replan is not None and not 1 <= replan <= chunk:
             raise ValueError(f"--replan {replan}: the {name} policy's chunk is {chunk} action(s)")
 
@@ -196,7 +197,7 @@ def policy_factory(name: str, obs_format: str | None, replan: int | None, seed: 
 
                 spec = expert.expert_policy(env)
             else:
-                spec = {"zero": rollout.zero_policy, "random": rollout.random_policy}[name]()
+                spec = {"zero": zero_policy, "random": random_policy}[name]()
             return spec if replan is None else _with_replan(spec, replan)
         return basic, None
     kind, sep, rest = name.partition(":")

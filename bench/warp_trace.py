@@ -32,7 +32,7 @@ from mujoco.mjx.third_party.mujoco_warp._src import warp_util  # noqa: E402
 
 from mjx_tasks.assets import paths, scene  # noqa: E402
 from mjx_tasks.assets.tasks import load_task  # noqa: E402
-from mjx_tasks.env import EnvConfig  # noqa: E402
+from mjx_tasks.sim.env import EnvConfig  # noqa: E402
 
 
 def held_state(suite: str, task: int, settle_substeps: int = 300) -> tuple[mujoco.MjModel, mujoco.MjData]:

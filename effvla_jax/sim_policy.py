@@ -1,6 +1,6 @@
 """An effvla_jax policy in the simulator's rollout: env observation -> `policy.act` obs -> action chunk.
 
-- images: agentview + wrist through `mjx_tasks.obs_format` (default `effvla`: upright, at the model's
+- images: agentview + wrist through `mjx_tasks.sim.obs_format` (default `effvla`: upright, at the model's
   vision image size), uint8 [B, 2, S, S, 3];
 - proprio: the format's layout (eef8 = eef pos, axis-angle, gripper qpos: the model's proprio_dim 8);
 - tokens: the world's instruction (the language axis's rewrite where there is one) as Qwen2.5 ChatML
@@ -21,8 +21,8 @@ import numpy as np
 
 from effvla_jax import policy as policy_lib
 from effvla_jax import vocab as vocab_lib
-from mjx_tasks import obs_format
-from mjx_tasks.rollout import PolicySpec
+from mjx_tasks.sim import obs_format
+from mjx_tasks.sim.policy import PolicySpec
 
 
 @functools.lru_cache(maxsize=1)

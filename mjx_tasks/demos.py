@@ -43,7 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_tasks import obs_format
+from mjx_tasks.sim import obs_format
 
 FORMAT = "effvla-demos/1"
 PROPRIO_LAYOUT = "eef_pos[3] + eef_axis_angle[3] (of eef_quat xyzw) + gripper_qpos[2]"
@@ -64,7 +64,7 @@ def quat_to_axis_angle(q: jax.Array) -> jax.Array:
 
 def proprio_vector(obs: dict[str, jax.Array]) -> jax.Array:
     """The 8-D proprio of PROPRIO_LAYOUT from the env's observation dict (batched or not): the
-    `eef8` layout of mjx_tasks.obs_format, which the evaluation's policy adapter uses too."""
+    `eef8` layout of mjx_tasks.sim.obs_format, which the evaluation's policy adapter uses too."""
     return obs_format.proprio(_EEF8, obs).astype(jnp.float32)
 
 
@@ -342,7 +342,7 @@ def _scene_groups(suite: str, tasks: list[int]) -> list[list[int]]:
 def make_block_fn(benv, spec, block: int):
     """jit(state, pstate, key) -> (state, pstate, images [N, n_cam, R, R, 3], proprio [block, N, 8],
     actions [block, N, 7], active [block, N]): render once, then `block` closed-loop expert steps."""
-    from mjx_tasks import rollout
+    from mjx_tasks.sim.policy import policy_obs, query
 
     cams = benv.render_config.cameras
 
@@ -352,8 +352,8 @@ def make_block_fn(benv, spec, block: int):
 
         def body(carry, k):
             s, ps = carry
-            s, obs = rollout.policy_obs(benv, spec, s)
-            a, ps = rollout.query(spec, obs, ps, k, benv.num_worlds)
+            s, obs = policy_obs(benv, spec, s)
+            a, ps = query(spec, obs, ps, k, benv.num_worlds)
             out = (proprio_vector(s.obs), a[:, 0], ~s.done)
             return (benv.step(s, a[:, 0], render=False), ps), out
 
@@ -368,8 +368,8 @@ def generate(suite: str, tasks: list[int], episodes: int, writer: ShardWriter, *
              show_progress: bool = True) -> None:
     """Run the expert on `episodes` init states of each task (batched by scene) and feed the writer."""
     from mjx_tasks import expert
-    from mjx_tasks.batched import BatchedEnv, RenderConfig
-    from mjx_tasks.env import EnvConfig, LiberoEnv
+    from mjx_tasks.sim.batched import BatchedEnv, RenderConfig
+    from mjx_tasks.sim.env import EnvConfig, LiberoEnv
     from mjx_tasks.assets.progress import Progress
 
     K = writer.image_every

@@ -25,7 +25,8 @@ import numpy as np
 
 from mjx_tasks import grid as grid_lib
 from mjx_tasks.assets.progress import Progress
-from mjx_tasks.rollout import PolicySpec, batch_program, check_batch, over_devices
+from mjx_tasks.rollout import batch_program, check_batch, over_devices
+from mjx_tasks.sim.policy import PolicySpec
 
 PolicyFactory = Callable[[Any], PolicySpec]   # LiberoEnv -> PolicySpec (the expert's tables depend on the env)
 
@@ -121,8 +122,8 @@ class SceneRuntime:
 def build_scene(cfg: EngineConfig, suite: str, scene_tasks: tuple[int, ...], worlds_per_device: int,
                 axes: list[str], policy_factory: PolicyFactory) -> SceneRuntime:
     from mjx_tasks.assets import scene
-    from mjx_tasks.batched import BatchedEnv, RenderConfig
-    from mjx_tasks.env import EnvConfig, LiberoEnv
+    from mjx_tasks.sim.batched import BatchedEnv, RenderConfig
+    from mjx_tasks.sim.env import EnvConfig, LiberoEnv
     from perturbations import base, cells as pcells
 
     req = pcells.env_requirements(axes, cfg.modes) if axes else {"edits": {}, "render": {}, "image_transform": None}

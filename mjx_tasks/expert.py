@@ -23,7 +23,8 @@ import numpy as np
 from mjx_tasks import expert_geom_jax as G
 from mjx_tasks import expert_plan as P
 from mjx_tasks import expert_primitives as prim
-from mjx_tasks.precision import full_f32
+from mjx_tasks.sim.policy import PolicySpec
+from mjx_tasks.sim.precision import full_f32
 
 PRIVILEGED_KEYS = ("xpos", "xmat", "site_xpos", "site_xmat", "geom_xpos", "geom_xmat", "qpos", "atoms", "task")
 NUM_PHASES = (1, len(prim.PICK_PHASES), len(prim.PULL_PHASES), len(prim.PUSH_PHASES), len(prim.TWIST_PHASES),
@@ -119,8 +120,6 @@ def policy_step(tb: prim.Tables, ps: ExpertState, privileged: dict[str, jax.Arra
 
 def expert_policy(env, name: str = "expert"):
     """PolicySpec of the expert for a LiberoEnv (tables built from its tasks' first init states)."""
-    from mjx_tasks.rollout import PolicySpec
-
     plan = P.build_plan(env.mj_model, env.robot, env.specs, env.init_states[:, 0])
     tb = prim.tables(plan)
 

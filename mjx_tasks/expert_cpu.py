@@ -1,7 +1,7 @@
-"""The expert on plain CPU MuJoCo (mjx_tasks.cpu_reference.CpuOSCEnv): fast iteration and success tables.
+"""The expert on plain CPU MuJoCo (mjx_tasks.sim.cpu_reference.CpuOSCEnv): fast iteration and success tables.
 
 The same jitted expert step (one world, no vmap) reads the privileged state from `mujoco.MjData`
-(float32, as on the device) and the goal atoms from mjx_tasks.predicates over MuJoCo's own contacts;
+(float32, as on the device) and the goal atoms from mjx_tasks.sim.predicates over MuJoCo's own contacts;
 CpuOSCEnv runs robosuite's controller in float64. A plan that succeeds here succeeds in the MJX env
 up to float32 round-off (same model, controller and step sequence).
 
@@ -19,7 +19,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from mjx_tasks import cpu_reference, expert, expert_plan, expert_primitives, predicates
+from mjx_tasks import expert, expert_plan, expert_primitives
+from mjx_tasks.sim import cpu_reference, predicates
 from mjx_tasks.assets import paths, scene
 from mjx_tasks.assets.tasks import load_task
 from mjx_tasks.assets.suites import SETTLE_ACTION, SETTLE_STEPS, get_suite, parse_tasks

@@ -7,7 +7,7 @@ rollout, through a host callback: `--policy package.module:attr`.
     reset(instructions)       (optional: called before every batch of episodes, with the N instructions)
 It is called once on a blank one-world observation (instruction "probe", no reset) when the spec is built,
 so that a wrong output shape is reported in one line before the rollout compiles.
-obs = {"images": uint8 [N, n_cam, S, S, 3], "proprio": float32 [N, P] (see mjx_tasks.obs_format),
+obs = {"images": uint8 [N, n_cam, S, S, 3], "proprio": float32 [N, P] (see mjx_tasks.sim.obs_format),
        "instruction": list of N str} in the `--obs-format` conventions. The callback costs a device-host
 round trip per query (slower than a JAX policy, but it runs any existing LIBERO policy); it runs on one
 device (no data parallelism) and is ordered (a stateful policy sees its queries in sequence).
@@ -25,9 +25,9 @@ import jax.numpy as jnp
 from jax.experimental import io_callback
 import numpy as np
 
-from mjx_tasks import obs_format
-from mjx_tasks.env import ACTION_DIM
-from mjx_tasks.rollout import PolicySpec
+from mjx_tasks.sim import obs_format
+from mjx_tasks.sim.env import ACTION_DIM
+from mjx_tasks.sim.policy import PolicySpec
 
 
 def load(spec: str) -> Any:

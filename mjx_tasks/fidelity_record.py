@@ -29,7 +29,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from mjx_tasks import predicates
+from mjx_tasks.sim import predicates
+from mjx_tasks.sim.policy import policy_obs, query, random_policy, zero_policy
 
 FORMAT = "effvla-fidelity-record/1"
 BLOCK_STEPS = 8   # control steps per jitted call (one host sync per block)
@@ -99,22 +100,18 @@ def make_readout(env) -> Callable[[Any], dict[str, jax.Array]]:
 
 def make_policy(name: str, env):
     """The policy whose actions are recorded: the scripted expert, or a zero / random baseline."""
-    from mjx_tasks import rollout
-
     if name == "expert":
         from mjx_tasks import expert
 
         return expert.expert_policy(env)
     if name in ("zero", "random"):
-        return {"zero": rollout.zero_policy, "random": rollout.random_policy}[name]()
+        return {"zero": zero_policy, "random": random_policy}[name]()
     raise ValueError(f"unknown policy {name!r}; choose expert, zero or random")
 
 
 def block_runner(benv, policy, read, queries: int) -> Callable:
     """jit(state, pstate, key) -> (state, pstate, rows) after `queries` policy queries of `policy.chunk`
     steps each; rows = readout after every step plus the applied action, stacked [steps, N, ...]."""
-    from mjx_tasks import rollout
-
     env, n = benv.env, benv.num_worlds
 
     def env_step(state, action):
@@ -127,8 +124,8 @@ def block_runner(benv, policy, read, queries: int) -> Callable:
 
     def one_query(carry, key):
         state, pstate = carry
-        state, obs = rollout.policy_obs(benv, policy, state)
-        actions, pstate = rollout.query(policy, obs, pstate, key, n)
+        state, obs = policy_obs(benv, policy, state)
+        actions, pstate = query(policy, obs, pstate, key, n)
 
         def body(s, a):
             s = env_step(s, a)
@@ -152,9 +149,8 @@ def record_scene(suite: str, jobs: Sequence[tuple[int, int]], *, steps: int | No
                  source: str = "expert", seed: int = 0, log: Callable[[str], None] = _log, env=None) -> list[Episode]:
     """Episodes (task, init index) of one scene in one batch of len(jobs) worlds (`env`: a LiberoEnv of
     len(jobs) worlds holding these tasks, to reuse one already built)."""
-    from mjx_tasks import rollout
-    from mjx_tasks.batched import BatchedEnv
-    from mjx_tasks.env import EnvConfig, LiberoEnv
+    from mjx_tasks.sim.batched import BatchedEnv
+    from mjx_tasks.sim.env import EnvConfig, LiberoEnv
 
     n = len(jobs)
     t0 = time.perf_counter()
@@ -178,7 +174,7 @@ def record_scene(suite: str, jobs: Sequence[tuple[int, int]], *, steps: int | No
     inits = jnp.asarray([i for _, i in jobs], jnp.int32)
     key, k_reset = jax.random.split(jax.random.PRNGKey(seed))
     state = jax.jit(lambda k: benv.reset(k, pos, inits, render=False))(k_reset)
-    pstate = None if policy.init is None else jax.jit(lambda s: policy.init(rollout.policy_obs(benv, policy, s)[1]))(state)
+    pstate = None if policy.init is None else jax.jit(lambda s: policy.init(policy_obs(benv, policy, s)[1]))(state)
     row0 = jax.device_get(jax.jit(read)(state))
     row0["action"] = np.zeros((n, 7), np.float32)  # placeholder, dropped: row 0 has no action
     rows = [{k: np.asarray(v)[None] for k, v in row0.items()}]

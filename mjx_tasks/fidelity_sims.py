@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from mjx_tasks import predicates
+from mjx_tasks.sim import predicates
 from mjx_tasks.assets import paths
 from mjx_tasks.fidelity_record import free_bodies
 from mjx_tasks.fidelity_trace import ACTION_DIM, ActionSource, Readout, Trace, check_actions, named_id, stack_rows
@@ -107,7 +107,7 @@ def with_solver(model: mujoco.MjModel, solver: mujoco.mjtSolver) -> mujoco.MjMod
 def run_cpu(model: mujoco.MjModel, robot: dict, spec: dict, objects: Sequence[str], flat_state: np.ndarray,
             actions: np.ndarray, sim: str = "cpu") -> Trace:
     """Replay in CpuOSCEnv (float64 CPU MuJoCo + our controller) on `model` with the task's fixture poses."""
-    from mjx_tasks.cpu_reference import CpuOSCEnv
+    from mjx_tasks.sim.cpu_reference import CpuOSCEnv
 
     actions = check_actions(actions)
     t0 = time.perf_counter()
@@ -211,6 +211,6 @@ def body_pose_with_fixtures(m: mujoco.MjModel, fixtures: dict) -> tuple[np.ndarr
 @functools.lru_cache(maxsize=4)
 def runner_for(suite: str, task: int) -> MjxRunner:
     """A one-world MJX runner of a task, kept per process: its jitted functions compile once."""
-    from mjx_tasks.env import EnvConfig, LiberoEnv
+    from mjx_tasks.sim.env import EnvConfig, LiberoEnv
 
     return MjxRunner(LiberoEnv(EnvConfig(suite=suite, tasks=(task,)), num_worlds=1), task)

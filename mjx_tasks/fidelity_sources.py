@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from mjx_tasks import predicates
+from mjx_tasks.sim import predicates
 from mjx_tasks.fidelity_record import free_bodies
 from mjx_tasks.fidelity_trace import ACTION_DIM, ActionSource, check_actions, named_id
 

@@ -9,7 +9,7 @@ import jax
 import mujoco
 import numpy as np
 
-from mjx_tasks import predicates
+from mjx_tasks.sim import predicates
 
 
 ACTION_DIM = 7

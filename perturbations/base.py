@@ -4,7 +4,7 @@ An axis is a module with
     sample(key, level, scene: SceneInfo) -> dict      # ONE world's perturbation (a pytree)
     identity(scene: SceneInfo) -> dict                # the same structure, changing nothing
 deterministic in `key`; `level` 0 is the identity, 1..5 harder. The returned dict uses the keys the env
-understands (mjx_tasks.env.PERTURBATION_KEYS: "model", "qpos_delta", "nullspace_target") plus
+understands (mjx_tasks.sim.env.PERTURBATION_KEYS: "model", "qpos_delta", "nullspace_target") plus
 axis-specific entries for wrappers and policies ("image" for sensor noise, "instruction" for language).
 A cell (suite x axis x level) is one batch: `batch(axis, key, level, scene, task, episode)` draws one
 perturbation per world from a key folded with (task, episode), so episode i of a task gets the same

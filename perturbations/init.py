@@ -16,7 +16,7 @@ toward the perturbed pose's hand orientation and posture (on CPU with robosuite'
 5-7 cm at the hand for r = 0.5), and the nullspace target stays perturbed for the whole episode.
 
 Two modes, both emitting `nullspace_target` and `reset_qpos` = nominal + r u (`reset_qpos` is the
-pose robosuite's controller was built at; mjx_tasks.env uses its nominal pose for that cache until it
+pose robosuite's controller was built at; mjx_tasks.sim.env uses its nominal pose for that cache until it
 reads this key):
 - "true" (default): the arm really starts at nominal + r u (`qpos_delta` on the arm joints; objects
   keep the task's init state), as if the reload did not happen;

@@ -12,14 +12,14 @@ os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
 @pytest.fixture(scope="session")
 def spatial_env():
-    from mjx_tasks.env import EnvConfig, LiberoEnv
+    from mjx_tasks.sim.env import EnvConfig, LiberoEnv
 
     return LiberoEnv(EnvConfig(suite="libero_spatial", tasks=(0, 1)), num_worlds=2)
 
 
 @pytest.fixture(scope="session")
 def spatial_benv(spatial_env):
-    from mjx_tasks.batched import BatchedEnv, RenderConfig
+    from mjx_tasks.sim.batched import BatchedEnv, RenderConfig
 
     return BatchedEnv(spatial_env, RenderConfig(resolution=128))
 

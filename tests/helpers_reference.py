@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from mjx_tasks import predicates
+from mjx_tasks.sim import predicates
 from mjx_tasks.assets import paths, reference
 
 # One edit: (qpos address, values written there) pairs, applied over a base qpos.

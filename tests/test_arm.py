@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjx_tasks import arm as arm_lib
+from mjx_tasks.sim import arm as arm_lib
 from mjx_tasks.assets import scene
 from mjx_tasks.assets.export import export_task
 

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_tasks.controller import spd_inverse
+from mjx_tasks.sim.controller import spd_inverse
 
 
 @pytest.mark.parametrize("n", [3, 6, 7])

@@ -149,7 +149,7 @@ def test_demo_frames_are_what_the_eval_adapter_feeds(spatial_reset, spatial_benv
     same orientation, size, camera order and proprio layout, bit for bit."""
     import jax.numpy as jnp
 
-    from mjx_tasks import obs_format
+    from mjx_tasks.sim import obs_format
 
     state = spatial_reset
     cams = spatial_benv.render_config.cameras

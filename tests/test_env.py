@@ -10,10 +10,11 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjx_tasks import cpu_reference
-from mjx_tasks.batched import check_actions
-from mjx_tasks.env import EnvConfig, LiberoEnv, put_warp_model
-from mjx_tasks.rollout import PolicySpec, run_episodes
+from mjx_tasks.sim import cpu_reference
+from mjx_tasks.sim.batched import check_actions
+from mjx_tasks.sim.env import EnvConfig, LiberoEnv, put_warp_model
+from mjx_tasks.rollout import run_episodes
+from mjx_tasks.sim.policy import PolicySpec, policy_obs
 from mjx_tasks.assets.suites import SETTLE_ACTION
 
 
@@ -190,15 +191,15 @@ def _world(state, i):
 
 def test_simulator_math_uses_full_float32_matmuls(spatial_env, spatial_reset):
     """JAX lets GPUs run float32 dots in TF32 by default; the env's reset, step and the expert must not
-    (mjx_tasks/precision.py): every dot_general they lower to asks for HIGHEST precision."""
+    (mjx_tasks/sim/precision.py): every dot_general they lower to asks for HIGHEST precision."""
     import re
 
     from mjx_tasks import expert, rollout
-    from mjx_tasks.batched import BatchedEnv
+    from mjx_tasks.sim.batched import BatchedEnv
 
     benv = BatchedEnv(spatial_env, render=None)
     policy = expert.expert_policy(spatial_env)
-    obs = rollout.policy_obs(benv, policy, spatial_reset)[1]
+    obs = policy_obs(benv, policy, spatial_reset)[1]
     lowered = {
         "reset": jax.jit(lambda k: benv.reset(k, jnp.array([0, 1]), jnp.array([0, 0]), render=False)).lower(
             jax.random.PRNGKey(0)),
@@ -214,8 +215,8 @@ def test_simulator_math_uses_full_float32_matmuls(spatial_env, spatial_reset):
 
 _LOWER_RESET = """
 import hashlib, jax, jax.numpy as jnp
-from mjx_tasks.batched import BatchedEnv
-from mjx_tasks.env import EnvConfig, LiberoEnv
+from mjx_tasks.sim.batched import BatchedEnv
+from mjx_tasks.sim.env import EnvConfig, LiberoEnv
 env = LiberoEnv(EnvConfig(suite="libero_spatial", tasks=(0,)), num_worlds=1)
 benv = BatchedEnv(env, render=None)
 low = jax.jit(lambda k: benv.reset(k, jnp.zeros(1, jnp.int32), jnp.zeros(1, jnp.int32), render=False))

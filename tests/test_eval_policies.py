@@ -9,7 +9,8 @@ import pytest
 
 import eval as eval_cli
 from effvla_jax import checkpoint, sim_policy
-from mjx_tasks import external_policy, obs_format
+from mjx_tasks import external_policy
+from mjx_tasks.sim import obs_format
 
 
 def _env_obs(n: int, size: int) -> dict:

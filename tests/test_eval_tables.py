@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 import eval as eval_cli
-from mjx_tasks import grid, obs_format, tables
+from mjx_tasks import grid, tables
+from mjx_tasks.sim import obs_format
 
 
 def _rec(suite, axis, level, n, s):

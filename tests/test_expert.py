@@ -297,13 +297,14 @@ def test_mjx_rollout_reaches_the_bowl(spatial_env):
     """The same expert, batched and jitted inside the MJX rollout: two worlds of different tasks of one
     scene in one batch, the policy state carried through the scan (no host round trips within a call)."""
     from mjx_tasks import rollout
-    from mjx_tasks.batched import BatchedEnv
+    from mjx_tasks.sim.policy import policy_obs
+    from mjx_tasks.sim.batched import BatchedEnv
 
     benv = BatchedEnv(spatial_env, render=None)
     policy = expert.expert_policy(spatial_env)
     state = jax.jit(lambda k: benv.reset(k, jnp.array([0, 1]), jnp.array([0, 0]), render=False))(
         jax.random.PRNGKey(0))
-    ps = jax.jit(lambda s: policy.init(rollout.policy_obs(benv, policy, s)[1]))(state)
+    ps = jax.jit(lambda s: policy.init(policy_obs(benv, policy, s)[1]))(state)
     run = rollout.chunk_runner(benv, policy, queries=20)
     plan = P.build_plan(spatial_env.mj_model, spatial_env.robot, spatial_env.specs, spatial_env.init_states[:, 0])
     dists = []

@@ -13,7 +13,7 @@ import pytest
 
 from mjx_tasks import fidelity_floor
 from mjx_tasks.assets import paths, scene
-from mjx_tasks.cpu_reference import CpuOSCEnv
+from mjx_tasks.sim.cpu_reference import CpuOSCEnv
 from mjx_tasks.assets.suites import SETTLE_ACTION, SETTLE_STEPS
 
 SUITE, TASK, INIT, BOWL = "libero_spatial", 5, 1, "akita_black_bowl_1_main"

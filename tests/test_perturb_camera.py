@@ -135,8 +135,8 @@ def test_determinism_levels_and_bad_input(sim_scene):
 
 @pytest.fixture(scope="module")
 def sim():
-    from mjx_tasks.batched import BatchedEnv, RenderConfig
-    from mjx_tasks.env import EnvConfig, LiberoEnv
+    from mjx_tasks.sim.batched import BatchedEnv, RenderConfig
+    from mjx_tasks.sim.env import EnvConfig, LiberoEnv
 
     env = LiberoEnv(EnvConfig(suite="libero_spatial", tasks=(0, 1), settle_steps=2), num_worlds=2)
     benv = BatchedEnv(env, RenderConfig(resolution=128))

@@ -9,7 +9,7 @@ import pytest
 
 from mjx_tasks.assets import scene as scene_lib
 from mjx_tasks.assets.tasks import scene_info_from_cache
-from mjx_tasks.env import PERTURBATION_KEYS
+from mjx_tasks.sim.env import PERTURBATION_KEYS
 from perturbations import base, cells, language, layout, noise
 
 SUITE = "libero_spatial"
@@ -59,7 +59,7 @@ def test_env_requirements_are_the_union_of_the_axes_needs():
     assert req["render"] == {"shadows": True}
     assert req["image_transform"] is noise.apply
     assert cells.env_requirements(["layout"], {"layout": "shift"})["edits"] == {}
-    from mjx_tasks.batched import RenderConfig
+    from mjx_tasks.sim.batched import RenderConfig
 
     scene_lib.SceneEdits(**req["edits"]), RenderConfig(**req["render"])    # the kwargs exist
     with pytest.raises(ValueError, match="mode"):

@@ -12,7 +12,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjx_tasks.env import EnvConfig, LiberoEnv
+from mjx_tasks.sim.env import EnvConfig, LiberoEnv
 from perturbations import base, init
 
 TASKS, INITS = jnp.array([0, 1]), jnp.array([0, 3])
@@ -122,14 +122,14 @@ def test_true_mode_holds_the_start_pose_through_settling(scene, env, sim, true5)
     print(f"true mode, r = 0.5: arm drift during settling {drift} rad")
     probe = dict(pert, reset_qpos=pert["reset_qpos"] + 0.2)
     if np.allclose(np.asarray(sim["load"](probe).osc.goal_rot), np.asarray(sim["load"](pert).osc.goal_rot)):
-        pytest.xfail(f"mjx_tasks.env ignores reset_qpos: the arm drifts {np.round(drift, 3)} rad while settling")
+        pytest.xfail(f"mjx_tasks.sim.env ignores reset_qpos: the arm drifts {np.round(drift, 3)} rad while settling")
     assert np.all(drift < 1e-2), drift
 
 
 def test_a_controller_built_at_the_start_pose_holds_it(scene, env):
     """CPU reference loop (robosuite's semantics): with the controller cache at `reset_qpos` the true start
     holds through settling; in reference mode the same cache drags the reloaded arm (the reference's effect)."""
-    from mjx_tasks import cpu_reference
+    from mjx_tasks.sim import cpu_reference
     from mjx_tasks.assets.suites import SETTLE_ACTION
 
     adr = np.asarray(scene.arm_qpos_adr)
@@ -196,7 +196,7 @@ def test_reference_mode_keeps_the_stored_arm_and_moves_the_controller_targets(sc
 def test_the_env_settles_as_robosuite_with_the_controller_built_at_the_start_pose(scene, env, sim, mode):
     """MJX env vs the CPU reference loop (robosuite's semantics, controller cache at `reset_qpos`) on the
     same level-5 worlds: the arm after settling agrees to a few mrad in both modes."""
-    from mjx_tasks import cpu_reference
+    from mjx_tasks.sim import cpu_reference
     from mjx_tasks.assets.suites import SETTLE_ACTION
 
     pert = _cell(init.axis(mode), scene, env, 5)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from mjx_tasks.assets import paths
-from mjx_tasks.env import PERTURBATION_KEYS
+from mjx_tasks.sim.env import PERTURBATION_KEYS
 from perturbations import base, language
 
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")

@@ -1,7 +1,7 @@
 """Layout axis: distractors parked in the scene model, task objects shifted by the level's distance,
 distractors moved onto free table cells; no interpenetration at reset, stable after settling.
 
-Physics checks run on CPU MuJoCo with robosuite's controller (mjx_tasks.cpu_reference, the same
+Physics checks run on CPU MuJoCo with robosuite's controller (mjx_tasks.sim.cpu_reference, the same
 execution model as the env) on the libero_spatial scene built with 5 distractors; the MJX env is used
 only to check that the axis goes through `reset` unchanged (level 0 bit for bit, level 3 = CPU qpos)."""
 from __future__ import annotations
@@ -13,7 +13,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjx_tasks import cpu_reference
+from mjx_tasks.sim import cpu_reference
 from mjx_tasks.assets import paths, scene as scene_lib, scene_distractors
 from mjx_tasks.assets.suites import SETTLE_ACTION
 from mjx_tasks.assets.tasks import scene_info_from_cache
@@ -216,7 +216,7 @@ def test_goal_objects_stay_on_the_table(scene, states, resolve):
 def test_through_the_mjx_env(scene, states):
     """The axis goes through LiberoEnv.reset_to: level 0 is the unperturbed load bit for bit, level 3's
     shift lands in the env's qpos (shift mode on the scene without distractors)."""
-    from mjx_tasks.env import EnvConfig, LiberoEnv
+    from mjx_tasks.sim.env import EnvConfig, LiberoEnv
 
     env = LiberoEnv(EnvConfig(suite=SUITE, tasks=(0, 3)), num_worlds=2)
     info = base.scene_info(env)

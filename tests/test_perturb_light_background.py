@@ -149,8 +149,8 @@ def sim():
     """Two worlds of libero_spatial task 0 (init states 0 and 3) in the scene with the pool, rendered with
     shadows on (so the per-light castshadow flags matter); the light and background perturbations share
     one structure (identity for the axis not under test): one compile."""
-    from mjx_tasks.batched import BatchedEnv, RenderConfig
-    from mjx_tasks.env import EnvConfig, LiberoEnv
+    from mjx_tasks.sim.batched import BatchedEnv, RenderConfig
+    from mjx_tasks.sim.env import EnvConfig, LiberoEnv
 
     env = LiberoEnv(EnvConfig(suite="libero_spatial", tasks=(0,), edits=POOL, settle_steps=2), num_worlds=2)
     benv = BatchedEnv(env, RenderConfig(resolution=128, shadows=True))

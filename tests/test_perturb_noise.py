@@ -137,8 +137,8 @@ def test_sample_levels_and_bad_input():
 
 @pytest.fixture(scope="module")
 def sim():
-    from mjx_tasks.batched import BatchedEnv, RenderConfig
-    from mjx_tasks.env import EnvConfig, LiberoEnv
+    from mjx_tasks.sim.batched import BatchedEnv, RenderConfig
+    from mjx_tasks.sim.env import EnvConfig, LiberoEnv
 
     env = LiberoEnv(EnvConfig(suite="libero_spatial", tasks=(0, 1), settle_steps=0), num_worlds=2)
     benv = BatchedEnv(env, RenderConfig(resolution=128), image_transform=noise.apply)

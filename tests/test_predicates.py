@@ -1,4 +1,4 @@
-"""Goal predicates (mjx_tasks/predicates.py over the specs compiled by mjx_tasks/assets/export.py) against
+"""Goal predicates (mjx_tasks/sim/predicates.py over the specs compiled by mjx_tasks/assets/export.py) against
 LIBERO's own evaluation, atom by atom, on states constructed in the reference sim (CPU MuJoCo).
 
 Per scene, every goal atom of every task sharing the scene model is moved around its threshold
@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import helpers_reference as H
-from mjx_tasks import predicates
+from mjx_tasks.sim import predicates
 from mjx_tasks.assets.suites import EVAL_SUITES, get_suite
 
 # (suite, tasks sharing one scene model; the env is built for the first). Together they use every

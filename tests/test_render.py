@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mjx_tasks.render import to_reference_orientation
+from mjx_tasks.sim.render import to_reference_orientation
 from mjx_tasks.assets.suites import SETTLE_ACTION
 
 

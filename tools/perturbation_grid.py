@@ -42,8 +42,8 @@ def render(suite: str, task: int, episode: int, resolution: int, seed: int, leve
     import jax.numpy as jnp
 
     from mjx_tasks.assets import scene as scene_lib
-    from mjx_tasks.batched import BatchedEnv, RenderConfig
-    from mjx_tasks.env import EnvConfig, LiberoEnv
+    from mjx_tasks.sim.batched import BatchedEnv, RenderConfig
+    from mjx_tasks.sim.env import EnvConfig, LiberoEnv
     from perturbations import base, cells
 
     req = cells.env_requirements(AXES)

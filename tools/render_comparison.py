@@ -4,7 +4,7 @@ offscreen render (robosuite + MuJoCo's OpenGL renderer), same task, same init st
     MUJOCO_GL=osmesa python tools/render_comparison.py --out docs/agentview_vs_reference.png
 
 Both are shown upright (the reference's `*_image` observations are stored upside down; see
-mjx_tasks/render.py).
+mjx_tasks/sim/render.py).
 """
 from __future__ import annotations
 
@@ -36,8 +36,8 @@ def our_images(suite: str, task: int, init: int, res: int) -> list[np.ndarray]:
     import jax
     import jax.numpy as jnp
 
-    from mjx_tasks.batched import BatchedEnv, RenderConfig
-    from mjx_tasks.env import EnvConfig, LiberoEnv
+    from mjx_tasks.sim.batched import BatchedEnv, RenderConfig
+    from mjx_tasks.sim.env import EnvConfig, LiberoEnv
 
     env = LiberoEnv(EnvConfig(suite=suite, tasks=(task,)), num_worlds=1)
     benv = BatchedEnv(env, RenderConfig(resolution=res))

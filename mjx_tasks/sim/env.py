@@ -1,13 +1,13 @@
 """A LIBERO scene as an MJX-warp environment with brax's `Env` API.
 
 `LiberoEnv.reset(rng, task, init_index) -> State` and `LiberoEnv.step(state, action) -> State` are pure
-and unbatched; `jax.vmap` runs them over worlds (see `mjx_tasks.batched` for the wrapper that also
+and unbatched; `jax.vmap` runs them over worlds (see `mjx_tasks.sim.batched` for the wrapper that also
 renders, evaluates goals with one contact pass and handles episode ends). All worlds of an env share
 one scene model, and each world may run any task of that scene (the 10 libero_spatial tasks share a
 scene, as do the 10 libero_goal tasks).
 
 Physics: `mujoco.mjx` with `impl="warp"`, the scene's own 2 ms timestep, 25 substeps per 20 Hz control
-step, torque-controlled arm through robosuite's OSC_POSE (mjx_tasks.controller) and the fingers'
+step, torque-controlled arm through robosuite's OSC_POSE (mjx_tasks.sim.controller) and the fingers'
 position actuators. Action = [dx, dy, dz, rx, ry, rz, gripper] in [-1, 1] (gripper: -1 open, +1 close).
 """
 from __future__ import annotations
@@ -23,11 +23,11 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from mjx_tasks import arm as arm_lib
-from mjx_tasks import controller as osc
-from mjx_tasks import predicates
+from mjx_tasks.sim import arm as arm_lib
+from mjx_tasks.sim import controller as osc
+from mjx_tasks.sim import predicates
 from mjx_tasks.assets import paths, scene, scene_distractors
-from mjx_tasks.precision import full_f32
+from mjx_tasks.sim.precision import full_f32
 from mjx_tasks.assets.suites import SETTLE_ACTION, SETTLE_STEPS, get_suite, parse_tasks
 from mjx_tasks.assets.tasks import load_task
 

@@ -16,10 +16,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_tasks import predicates
-from mjx_tasks.env import ACTION_DIM, LiberoEnv, State
-from mjx_tasks.precision import full_f32
-from mjx_tasks.render import Renderer
+from mjx_tasks.sim import predicates
+from mjx_tasks.sim.env import ACTION_DIM, LiberoEnv, State
+from mjx_tasks.sim.precision import full_f32
+from mjx_tasks.sim.render import Renderer
 
 CAMERAS = {"agentview": "agentview", "wrist": "robot0_eye_in_hand"}
 

@@ -11,7 +11,7 @@ Per 20 Hz control step, 25 substeps of (as robosuite's `base.step` -> `SingleArm
   ctrl <- (torques, finger positions); mj_step.
 The arithmetic follows robosuite's order of operations (full-nv Jacobian products, `mj_fullM`, float32
 `quat2mat`) so that both runs agree to float64 round-off. Semantics are those of
-`mjx_tasks.controller` + `mjx_tasks.env.LiberoEnv.physics_step`, including the stale controller cache on
+`mjx_tasks.sim.controller` + `mjx_tasks.sim.env.LiberoEnv.physics_step`, including the stale controller cache on
 the first control step after a state load (`reference_first_step`).
 """
 from __future__ import annotations

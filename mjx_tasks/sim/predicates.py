@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from mjx_tasks.precision import full_f32
+from mjx_tasks.sim.precision import full_f32
 
 PAD, ON_OBJECT, ON_SITE, IN_SITE, JOINTS = 0, 1, 2, 3, 4
 KINDS = {"on_object": ON_OBJECT, "on_site": ON_SITE, "in_site": IN_SITE, "joints": JOINTS}

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_tasks import arm as arm_lib
+from mjx_tasks.sim import arm as arm_lib
 
 
 @dataclass(frozen=True, eq=False)
