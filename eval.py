@@ -193,7 +193,7 @@ def policy_factory(name: str, obs_format: str | None, replan: int | None, seed: 
 
         def basic(env):
             if name == "expert":
-                from mjx_tasks import expert
+                from mjx_tasks.expert import expert
 
                 spec = expert.expert_policy(env)
             else:

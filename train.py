@@ -160,7 +160,8 @@ def build_config(a: argparse.Namespace) -> policy.PolicyConfig:
 def load_demos(spec: str | None, a: argparse.Namespace):
     """The training corpus of --data: demo directories as they are, `expert:SUITE[:TASKS]` items
     generated now (MJX-warp expert, rendered at --demo-resolution) into memory."""
-    from mjx_tasks import demos
+    from mjx_tasks.assets import demo_format
+    from mjx_tasks.expert import demos
 
     if not spec:
         raise SystemExit("train.py: --data DIR[,DIR...] or expert:SUITE[:TASKS] is required "
@@ -186,8 +187,8 @@ def load_demos(spec: str | None, a: argparse.Namespace):
         print(f"[train] expert demos of {expert} generated in memory in {time.perf_counter() - t0:.0f} s",
               file=sys.stderr)
     try:
-        return demos.DemoSet(sources)
-    except demos.DemoError as e:
+        return demo_format.DemoSet(sources)
+    except demo_format.DemoError as e:
         raise SystemExit(f"train.py: {e}") from None
 
 
@@ -610,7 +611,7 @@ def main(argv: list[str] | None = None) -> Any:
 
     enable_jax_cache()
     if argv and argv[0] == "demos":
-        from mjx_tasks import demos
+        from mjx_tasks.expert import demos
         return demos.main(argv[1:])
     if argv and argv[0] == "bench":
         return bench(argv[1:])

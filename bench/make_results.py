@@ -61,7 +61,7 @@ TABLES: dict[str, Table] = {
         "Latency trace", "`bench/latency_trace.py`",
         ("substrate", "scale", "layout", "wall_ms_mean", "device_busy_ms_per_call", "host_to_first_kernel_ms")),
     "expert_cpu.jsonl": Table(
-        "Scripted expert on CPU MuJoCo", "`python -m mjx_tasks.expert_cpu --record ...`",
+        "Scripted expert on CPU MuJoCo", "`python -m mjx_tasks.expert.cpu --record ...`",
         ("suite", "task", "first_init", "episodes", "success_rate")),
     "fidelity.jsonl": Table(
         "Fidelity: MJX recordings replayed in the reference env", "`eval.py fidelity record` / `replay`",

@@ -9,7 +9,7 @@ them, see `obs_meta`); the eval adapter must build observations with the same fu
   (OpenVLA-OFT's bounds_q99), and then eval must apply `ActionNorm.unnormalize` (checkpoint meta).
 - images: demo frames at their stored size; training augments (train_step.augment) and resizes to
   the model's size, evaluation only resizes (augment with enabled=False).
-- proprio: mjx_tasks.demos.proprio_vector (8-D), unnormalised.
+- proprio: mjx_tasks.expert.demos.proprio_vector (8-D), unnormalised.
 Batches are a pure function of (seed, step): epoch e visits frames in permutation(seed, e), so a
 resumed run sees exactly the data the uninterrupted one would have.
 """
@@ -29,7 +29,7 @@ __all__ = ["ActionNorm", "encode_instructions", "batch_frames", "Batcher", "obs_
 
 
 class Frames(Protocol):
-    """What the batcher needs of a demo set (mjx_tasks.demos.DemoSet)."""
+    """What the batcher needs of a demo set (mjx_tasks.assets.demo_format.DemoSet)."""
     def __len__(self) -> int: ...
     def get(self, frames: np.ndarray, chunk: int) -> dict[str, np.ndarray]: ...
     @property
@@ -105,7 +105,7 @@ class ActionNorm:
 def obs_meta(cfg: policy.PolicyConfig, norm: ActionNorm, cameras: tuple[str, ...], demo_image_size: int) -> dict:
     """What an evaluator needs to feed this policy; stored in the checkpoint meta under 'obs'."""
     return {"cameras": list(cameras), "image_size": cfg.vision.image_size, "demo_image_size": demo_image_size,
-            "resize": "linear antialiased, no crop at eval", "proprio": "mjx_tasks.demos.proprio_vector",
+            "resize": "linear antialiased, no crop at eval", "proprio": "mjx_tasks.expert.demos.proprio_vector",
             "prompt": "effvla_jax.sim_policy.encode_instructions", "obs_format": "effvla",
             "action_norm": norm.to_meta(), "chunk": cfg.chunk}
 

@@ -101,7 +101,7 @@ def make_readout(env) -> Callable[[Any], dict[str, jax.Array]]:
 def make_policy(name: str, env):
     """The policy whose actions are recorded: the scripted expert, or a zero / random baseline."""
     if name == "expert":
-        from mjx_tasks import expert
+        from mjx_tasks.expert import expert
 
         return expert.expert_policy(env)
     if name in ("zero", "random"):

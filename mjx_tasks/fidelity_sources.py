@@ -134,11 +134,11 @@ def expert_source(runner: MjxRunner) -> ActionSource:
     try:
         return ExpertSource(runner)
     except ImportError as e:
-        raise SystemExit(f"--source expert needs mjx_tasks.expert ({e})") from None
+        raise SystemExit(f"--source expert needs mjx_tasks.expert.expert ({e})") from None
 
 
 class ExpertSource:
-    """The scripted expert (mjx_tasks.expert) as a closed-loop source: its policy state lives here, its
+    """The scripted expert (mjx_tasks.expert.expert) as a closed-loop source: its policy state lives here, its
     privileged observation is built from the MJX state, as the batched rollout would build it."""
     name = "expert"
 
@@ -157,7 +157,7 @@ class ExpertSource:
 
 @functools.lru_cache(maxsize=4)
 def _expert_fns(runner: MjxRunner):
-    from mjx_tasks import expert
+    from mjx_tasks.expert import expert
 
     env = runner.env
     spec, goals = expert.expert_policy(env), env.goals

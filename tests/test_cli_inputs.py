@@ -102,14 +102,14 @@ def test_grid_libero_shrinks_on_cpu_like_the_default_grid():
 def test_shards_are_readable_beyond_their_owner(tmp_path):
     import numpy as np
 
-    from mjx_tasks import demos
+    from mjx_tasks.assets import demo_format
 
     old = __import__("os").umask(0o022)
     try:
-        w = demos.ShardWriter(tmp_path / "d", ("agentview",), 8, 1)
+        w = demo_format.ShardWriter(tmp_path / "d", ("agentview",), 8, 1)
         t = w.task_index("libero_spatial", 0, "x")
-        w.add(demos.Episode(t, 0, True, np.zeros((2, 8), np.float32), np.zeros((2, 7), np.float32),
-                            {"agentview": np.zeros((2, 8, 8, 3), np.uint8)}), keep=True)
+        w.add(demo_format.Episode(t, 0, True, np.zeros((2, 8), np.float32), np.zeros((2, 7), np.float32),
+                                  {"agentview": np.zeros((2, 8, 8, 3), np.uint8)}), keep=True)
         w.flush()
     finally:
         __import__("os").umask(old)

@@ -8,20 +8,21 @@ import shutil
 import numpy as np
 import pytest
 
-from mjx_tasks import demos
+from mjx_tasks.assets import demo_format
+from mjx_tasks.expert import demos
 
 
-def _episode(rng, task: int, T: int, R: int, K: int, cams=("agentview", "wrist")) -> demos.Episode:
+def _episode(rng, task: int, T: int, R: int, K: int, cams=("agentview", "wrist")) -> demo_format.Episode:
     nf = math.ceil(T / K)
-    return demos.Episode(task=task, init=int(rng.integers(50)), success=True,
-                         proprio=rng.standard_normal((T, 8)).astype(np.float32),
-                         actions=rng.uniform(-1, 1, (T, 7)).astype(np.float32),
-                         images={c: rng.integers(0, 256, (nf, R, R, 3), np.uint8) for c in cams})
+    return demo_format.Episode(task=task, init=int(rng.integers(50)), success=True,
+                               proprio=rng.standard_normal((T, 8)).astype(np.float32),
+                               actions=rng.uniform(-1, 1, (T, 7)).astype(np.float32),
+                               images={c: rng.integers(0, 256, (nf, R, R, 3), np.uint8) for c in cams})
 
 
 def _write(tmp_path, R=16, K=2, n=5, shard_episodes=2, seed=0):
     rng = np.random.default_rng(seed)
-    w = demos.ShardWriter(tmp_path / "d", ("agentview", "wrist"), R, K, shard_episodes)
+    w = demo_format.ShardWriter(tmp_path / "d", ("agentview", "wrist"), R, K, shard_episodes)
     t0 = w.task_index("libero_spatial", 3, "pick up the bowl")
     t1 = w.task_index("libero_object", 0, "pick up the soup")
     eps = [_episode(rng, [t0, t1][i % 2], int(rng.integers(3, 12)), R, K) for i in range(n)]
@@ -34,7 +35,7 @@ def _write(tmp_path, R=16, K=2, n=5, shard_episodes=2, seed=0):
 
 def test_roundtrip_identical(tmp_path):
     w, eps = _write(tmp_path)
-    ds = demos.DemoSet(tmp_path / "d")
+    ds = demo_format.DemoSet(tmp_path / "d")
     assert len(ds.shards) == 3 and ds.counts["libero_spatial/3"] == {"attempted": 4, "kept": 3}
     K, chunk = 2, 4
     assert len(ds) == sum(math.ceil(len(e.actions) / K) for e in eps)
@@ -54,8 +55,8 @@ def test_roundtrip_identical(tmp_path):
     assert ds.instructions == ["pick up the bowl", "pick up the soup"]
     # Two directories concatenate, task ids offset.
     w2, eps2 = _write(tmp_path / "b", seed=1)
-    both = demos.DemoSet([tmp_path / "d", tmp_path / "b" / "d"])
-    assert len(both) == len(ds) + len(demos.DemoSet(tmp_path / "b" / "d"))
+    both = demo_format.DemoSet([tmp_path / "d", tmp_path / "b" / "d"])
+    assert len(both) == len(ds) + len(demo_format.DemoSet(tmp_path / "b" / "d"))
     assert both.get(np.array([len(ds)]), 1)["task"][0] == 2 + eps2[0].task
 
 
@@ -63,8 +64,8 @@ def test_in_memory_writer_reads_as_the_disk_one(tmp_path):
     """ShardWriter(None, ...) (train.py's on-the-fly expert: sources) gives the DemoSet a disk writer
     gives for the same episodes, alone and mixed with a directory."""
     rng = np.random.default_rng(3)
-    disk = demos.ShardWriter(tmp_path / "d", ("agentview", "wrist"), 16, 2, shard_episodes=2)
-    mem = demos.ShardWriter(None, ("agentview", "wrist"), 16, 2, shard_episodes=2)
+    disk = demo_format.ShardWriter(tmp_path / "d", ("agentview", "wrist"), 16, 2, shard_episodes=2)
+    mem = demo_format.ShardWriter(None, ("agentview", "wrist"), 16, 2, shard_episodes=2)
     for w in (disk, mem):
         w.task_index("libero_spatial", 3, "pick up the bowl")
     eps = [_episode(rng, 0, int(rng.integers(3, 12)), 16, 2) for _ in range(5)]
@@ -72,24 +73,24 @@ def test_in_memory_writer_reads_as_the_disk_one(tmp_path):
         for e in eps:
             w.add(e, keep=True)
         w.add(_episode(rng, 0, 4, 16, 2), keep=False)
-    with pytest.raises(demos.DemoError, match="flush"):
-        demos.DemoSet([mem])
+    with pytest.raises(demo_format.DemoError, match="flush"):
+        demo_format.DemoSet([mem])
     disk.flush(), mem.flush()
     assert mem.out is None and len(mem.memory) == 3 and [x.name for x in tmp_path.iterdir()] == ["d"]
-    a, b = demos.DemoSet(tmp_path / "d"), demos.DemoSet([mem])
+    a, b = demo_format.DemoSet(tmp_path / "d"), demo_format.DemoSet([mem])
     assert len(a) == len(b) and a.counts == b.counts and a.instructions == b.instructions
     idx = np.arange(len(a))[::-1]
     for k, v in a.get(idx, 8).items():
         np.testing.assert_array_equal(v, b.get(idx, 8)[k])
-    both = demos.DemoSet([tmp_path / "d", mem])
+    both = demo_format.DemoSet([tmp_path / "d", mem])
     assert len(both) == 2 * len(a) and both.get(np.array([len(a)]), 8)["task"][0] == 1   # second task table
 
 
 def test_missing_shard_fails_clearly(tmp_path):
     _write(tmp_path)
     shutil.rmtree(tmp_path / "d" / "shard_00001")
-    with pytest.raises(demos.DemoError, match="shard_00001.*missing"):
-        demos.DemoSet(tmp_path / "d")
+    with pytest.raises(demo_format.DemoError, match="shard_00001.*missing"):
+        demo_format.DemoSet(tmp_path / "d")
 
 
 def test_wrong_image_shape_fails_clearly(tmp_path):
@@ -97,22 +98,22 @@ def test_wrong_image_shape_fails_clearly(tmp_path):
     f = tmp_path / "d" / "shard_00000" / "wrist.npy"
     im = np.load(f)
     np.save(f, im[:, :8])                                      # 16 x 16 -> 8 x 16
-    with pytest.raises(demos.DemoError, match=r"wrist images are uint8\[.*8, 16, 3\].*index says"):
-        demos.DemoSet(tmp_path / "d")
+    with pytest.raises(demo_format.DemoError, match=r"wrist images are uint8\[.*8, 16, 3\].*index says"):
+        demo_format.DemoSet(tmp_path / "d")
     idx = json.loads((tmp_path / "d" / "index.json").read_text())
     idx["format"] = "other"
     (tmp_path / "d" / "index.json").write_text(json.dumps(idx))
-    with pytest.raises(demos.DemoError, match="format"):
-        demos.DemoSet(tmp_path / "d")
-    with pytest.raises(demos.DemoError, match="no index.json"):
-        demos.DemoSet(tmp_path / "nothing")
+    with pytest.raises(demo_format.DemoError, match="format"):
+        demo_format.DemoSet(tmp_path / "d")
+    with pytest.raises(demo_format.DemoError, match="no index.json"):
+        demo_format.DemoSet(tmp_path / "nothing")
 
 
 def test_writer_rejects_bad_episode(tmp_path):
-    w = demos.ShardWriter(tmp_path / "d", ("agentview",), 16, 2)
+    w = demo_format.ShardWriter(tmp_path / "d", ("agentview",), 16, 2)
     t = w.task_index("libero_spatial", 0, "x")
     ep = _episode(np.random.default_rng(0), t, 5, 8, 2, cams=("agentview",))   # 8 px, writer says 16
-    with pytest.raises(demos.DemoError, match="agentview images"):
+    with pytest.raises(demo_format.DemoError, match="agentview images"):
         w.add(ep, keep=True)
 
 
@@ -128,11 +129,11 @@ def test_axis_angle_matches_rotation():
 def test_generate_short_mjx(tmp_path):
     """Two worlds of one libero_spatial task, 6 control steps, images every 3: the shard holds what
     the renderer and the expert produced (failed episodes kept: 6 steps cannot succeed)."""
-    w = demos.ShardWriter(tmp_path / "g", ("agentview", "wrist"), 32, 3, shard_episodes=8)
+    w = demo_format.ShardWriter(tmp_path / "g", ("agentview", "wrist"), 32, 3, shard_episodes=8)
     demos.generate("libero_spatial", [0], 2, w, worlds=2, max_steps=6, keep_failed=True, show_progress=False)
     w.flush()
     assert w.counts["libero_spatial/0"] == {"attempted": 2, "kept": 2}
-    ds = demos.DemoSet(tmp_path / "g")
+    ds = demo_format.DemoSet(tmp_path / "g")
     assert len(ds) == 4                                       # 2 episodes x ceil(6 / 3) frames
     b = ds.get(np.arange(4), 8)
     assert b["images"].shape == (4, 2, 32, 32, 3) and b["images"].std() > 5   # rendered, not blank

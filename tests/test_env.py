@@ -194,7 +194,8 @@ def test_simulator_math_uses_full_float32_matmuls(spatial_env, spatial_reset):
     (mjx_tasks/sim/precision.py): every dot_general they lower to asks for HIGHEST precision."""
     import re
 
-    from mjx_tasks import expert, rollout
+    from mjx_tasks import rollout
+    from mjx_tasks.expert import expert
     from mjx_tasks.sim.batched import BatchedEnv
 
     benv = BatchedEnv(spatial_env, render=None)

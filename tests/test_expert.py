@@ -1,4 +1,4 @@
-"""The scripted expert (mjx_tasks.expert): phase logic on constructed states, short closed-loop rollouts
+"""The scripted expert (mjx_tasks.expert.expert): phase logic on constructed states, short closed-loop rollouts
 that bring the gripper to the object of each goal type (CPU MuJoCo, and the MJX env for one task), and
 plan tables for all 40 LIBERO tasks. Grasp searches are memoised on disk (expert_plan.cached_grasps), so
 the first run of this file is the slow one."""
@@ -11,10 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_tasks import expert, expert_plan as P
-from mjx_tasks import expert_primitives as prim
-from mjx_tasks.expert_geometry import hand_lead
-from mjx_tasks.expert_cpu import CpuExpert
+from mjx_tasks.expert import expert, plan as P
+from mjx_tasks.expert import primitives as prim
+from mjx_tasks.expert.geometry import hand_lead
+from mjx_tasks.expert.cpu import CpuExpert
 
 _CACHE: dict[tuple[str, int], CpuExpert] = {}
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mjx_tasks.expert_cpu import CpuExpert
+from mjx_tasks.expert.cpu import CpuExpert
 
 FIXTURE = Path(__file__).resolve().parent / "fixtures" / "expert_actions.npz"
 

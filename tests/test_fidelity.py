@@ -254,7 +254,7 @@ def _policy_spec_is_stateful() -> bool:
 def test_expert_source_builds_the_experts_privileged_obs(runner):
     """The expert as a fidelity source reads a privileged observation built from the MJX state; its first
     action equals the one it computes from the same settled state read off CPU MuJoCo (expert.numpy_obs)."""
-    from mjx_tasks import expert
+    from mjx_tasks.expert import expert
 
     env = runner.env
     state, r = runner.start(runner.init_state(INIT), INIT)

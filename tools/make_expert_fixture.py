@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mjx_tasks.expert_cpu import CpuExpert
+from mjx_tasks.expert.cpu import CpuExpert
 
 SUITE, TASK, INIT, STEPS = "libero_spatial", 0, 0, 150
 OUT = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "expert_actions.npz"

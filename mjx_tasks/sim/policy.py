@@ -7,7 +7,7 @@ A policy is a pure function over the batched observation dict, jitted together w
   and is carried through the jitted rollout (no host round-trips).
 With `privileged=True`, `obs["privileged"]` holds simulator state that a deployed policy cannot see
 (`privileged_obs`: body / site / geom poses, qpos, qvel, the goal atoms, the world's task index); the
-scripted expert (mjx_tasks.expert) reads it.
+scripted expert (mjx_tasks.expert.expert) reads it.
 """
 from __future__ import annotations
 

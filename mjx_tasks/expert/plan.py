@@ -12,7 +12,7 @@ Order: prerequisites and Open / TurnOn / TurnOff first, pick-and-place next, Clo
 is closed after something was put inside). Every number the primitives need - body, site and joint ids,
 grasp candidates in the object's own frame, handle points, push points, heights - is read off the model
 here and padded into arrays [tasks, sub-goals, ...], so worlds running different tasks of one scene share
-one batch and the policy (mjx_tasks.expert) is a pure function of these tables and the state.
+one batch and the policy (mjx_tasks.expert.expert) is a pure function of these tables and the state.
 """
 from __future__ import annotations
 
@@ -26,7 +26,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from mjx_tasks import expert_geometry as geo
+from mjx_tasks.expert import geometry as geo
 from mjx_tasks.assets import paths
 
 NONE, PICK, PULL, PUSH, TWIST, DOOR, INSERT = range(7)

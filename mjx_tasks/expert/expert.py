@@ -1,6 +1,6 @@
 """The batched scripted expert: a jittable policy over privileged state that emits OSC_POSE actions.
 
-Each world runs its task's ordered sub-goals (mjx_tasks.expert_plan), one manipulation primitive at a
+Each world runs its task's ordered sub-goals (mjx_tasks.expert.plan), one manipulation primitive at a
 time, as a small phase machine whose state (`ExpertState`: sub-goal, phase, timer, chosen grasp,
 latched poses) is a pytree carried through the rollout. Every control step, per world:
   1. read the poses it needs from the privileged observation (keys `PRIVILEGED_KEYS`);
@@ -20,9 +20,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_tasks import expert_geom_jax as G
-from mjx_tasks import expert_plan as P
-from mjx_tasks import expert_primitives as prim
+from mjx_tasks.expert import geom_jax as G
+from mjx_tasks.expert import plan as P
+from mjx_tasks.expert import primitives as prim
 from mjx_tasks.sim.policy import PolicySpec
 from mjx_tasks.sim.precision import full_f32
 

@@ -5,7 +5,7 @@ The same jitted expert step (one world, no vmap) reads the privileged state from
 CpuOSCEnv runs robosuite's controller in float64. A plan that succeeds here succeeds in the MJX env
 up to float32 round-off (same model, controller and step sequence).
 
-    python -m mjx_tasks.expert_cpu --suite libero_spatial --tasks 0-9 --episodes 10
+    python -m mjx_tasks.expert.cpu --suite libero_spatial --tasks 0-9 --episodes 10
 """
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from mjx_tasks import expert, expert_plan, expert_primitives
+from mjx_tasks.expert import expert, plan as expert_plan, primitives as expert_primitives
 from mjx_tasks.sim import cpu_reference, predicates
 from mjx_tasks.assets import paths, scene
 from mjx_tasks.assets.tasks import load_task
@@ -101,7 +101,7 @@ def _provenance(argv: list[str] | None) -> dict:
     commit = paths.git_commit()
     args = sys.argv[1:] if argv is None else argv
     return {"device": "cpu", "date": datetime.date.today().isoformat(), "git_commit": commit,
-            "command": "python -m mjx_tasks.expert_cpu " + " ".join(args)}
+            "command": "python -m mjx_tasks.expert.cpu " + " ".join(args)}
 
 
 def main(argv: list[str] | None = None) -> None:

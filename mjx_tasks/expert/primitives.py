@@ -1,5 +1,5 @@
 """The expert's manipulation primitives: per phase, a target pose, a gripper command and the conditions
-to advance or restart. Pure JAX over one world (vmapped by mjx_tasks.expert).
+to advance or restart. Pure JAX over one world (vmapped by mjx_tasks.expert.expert).
 
 Every primitive returns a `Cmd` for the world's current phase and the values it latches (`Latch`):
 the grasp candidate chosen on entering the approach, the eef position on entering a grasp / release,
@@ -31,9 +31,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_tasks import expert_geom_jax as G
-from mjx_tasks import expert_plan as P
-from mjx_tasks.expert_geometry import GripperGeometry, hand_lead
+from mjx_tasks.expert import geom_jax as G
+from mjx_tasks.expert import plan as P
+from mjx_tasks.expert.geometry import GripperGeometry, hand_lead
 
 PICK_PHASES = ("approach", "descend", "close", "lift", "carry", "lower", "release", "retreat")
 PULL_PHASES = ("pre-grasp", "insert", "close", "pull", "release", "retreat")
