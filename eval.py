@@ -295,7 +295,7 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
 
         return latency.main(argv[1:])
     if argv and argv[0] == "fidelity":
-        from mjx_tasks import fidelity
+        from mjx_tasks.fidelity import cli as fidelity
 
         return fidelity.main(argv[1:])
     a = parse_args(argv)

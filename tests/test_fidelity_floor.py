@@ -1,4 +1,4 @@
-"""The jitter floor of the fidelity replays (mjx_tasks.fidelity_floor), and the chaotic init state that
+"""The jitter floor of the fidelity replays (mjx_tasks.fidelity.floor), and the chaotic init state that
 motivated it: libero_spatial task 5 init 1 drops the bowl 11 cm onto the ramekin, concentric with it,
 so a 10 um shift decides which side it falls off during LIBERO's settling steps (CPU MuJoCo, float64).
 CPU only; no LIBERO packages needed (the scene cache and CpuOSCEnv)."""
@@ -11,7 +11,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjx_tasks import fidelity_floor
+from mjx_tasks.fidelity import floor as fidelity_floor
 from mjx_tasks.assets import paths, scene
 from mjx_tasks.sim.cpu_reference import CpuOSCEnv
 from mjx_tasks.assets.suites import SETTLE_ACTION, SETTLE_STEPS

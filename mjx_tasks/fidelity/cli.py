@@ -17,13 +17,13 @@ Two ways to run it:
   - one shot, on CPU (MJX one world stepped from the host, then the replays):
         python eval.py fidelity --suite libero_spatial --task 0 --init 0 --steps 60 [--source expert]
   - split, because the GPU machine has no LIBERO: `record` runs the expert batched in MJX, one batch per
-    scene, and writes an .npz (mjx_tasks.fidelity_record); `replay` (CPU, LIBERO installed) replays each
+    scene, and writes an .npz (mjx_tasks.fidelity.record); `replay` (CPU, LIBERO installed) replays each
     recorded episode and appends one record per episode; `report` prints the headline numbers:
         python eval.py fidelity record --suite libero_goal --tasks 0-9 --init 0 --out runs/fidelity/goal.npz
         python eval.py fidelity replay runs/fidelity/*.npz --out bench/results/fidelity.jsonl
         python eval.py fidelity report bench/results/fidelity.jsonl --source expert
 `replay --jitter N` adds N CPU replays per episode from the init state with the free objects' x, y moved
-by ~10 um (mjx_tasks.fidelity_floor): an episode whose jittered replays disagree on success is chaotic
+by ~10 um (mjx_tasks.fidelity.floor): an episode whose jittered replays disagree on success is chaotic
 there, and an MJX outcome they reach is no evidence against MJX-warp's physics (`--tasks 4,5` picks
 episodes of a recording).
 
@@ -47,14 +47,17 @@ import jax
 import mujoco
 import numpy as np
 
-from mjx_tasks import fidelity_floor
+from mjx_tasks.fidelity import floor as fidelity_floor
 from mjx_tasks.assets import paths
-from mjx_tasks.fidelity_record import Episode, free_bodies
-from mjx_tasks.fidelity_sims import (MjxRunner, ReferenceRunner, body_pose_with_fixtures, raw_model, run_cpu,
+from mjx_tasks.fidelity.record import Episode, free_bodies
+from mjx_tasks.fidelity.sims import (MjxRunner, ReferenceRunner, body_pose_with_fixtures, raw_model, run_cpu,
                                      runner_for, with_solver)
-from mjx_tasks.fidelity_sources import Recorded, expert_source, probe_factory
-from mjx_tasks.fidelity_trace import EEF_TOL_M, OBJ_TOL_M, ActionSource, Readout, Trace, check_actions, compare
+from mjx_tasks.fidelity.sources import Recorded, expert_source, probe_factory
+from mjx_tasks.fidelity.trace import EEF_TOL_M, OBJ_TOL_M, ActionSource, Readout, Trace, check_actions, compare
 from mjx_tasks.assets.suites import get_suite, parse_tasks
+from mjx_tasks.assets import scene
+from mjx_tasks.assets.tasks import load_task
+from mjx_tasks.fidelity import record as fidelity_record
 
 
 # ---------------------------------------------------------------------------------------------
@@ -102,7 +105,7 @@ def replay_against(ours: Ours, init_index: int, flat: np.ndarray, actions: np.nd
     compare every pair. `ref_state` replaces the reference's start state (to check that a wrong replay is
     caught); `check_init`: the reference's own init state must equal `flat`. `jitter` > 0 (with `cpu`):
     that many more CPU replays from the init state with the free objects' x, y moved by N(0,
-    `jitter_sigma`), summarized in out["jitter"] (mjx_tasks.fidelity_floor)."""
+    `jitter_sigma`), summarized in out["jitter"] (mjx_tasks.fidelity.floor)."""
     spec, objects = ours.spec, ours.objects
     if ref is not None and check_init and not np.array_equal(ref.init_states[init_index], flat):
         raise ValueError(f"init state {init_index} of the cache differs from LIBERO's: re-export the task")
@@ -167,9 +170,6 @@ def replay_against(ours: Ours, init_index: int, flat: np.ndarray, actions: np.nd
 @functools.lru_cache(maxsize=8)
 def ours_for(suite: str, task: int, scene_id: str) -> Ours:
     """Our scene model (with the env's default edits), robot and goal spec of a task, from the cache."""
-    from mjx_tasks.assets import scene
-    from mjx_tasks.assets.tasks import load_task
-
     spec = load_task(suite, task)
     if spec["scene"] != scene_id:
         raise ValueError(f"{suite} task {task} uses scene {spec['scene']} in this cache, the recording {scene_id}")
@@ -195,8 +195,6 @@ def replay_recordings(files: Sequence[str | Path], out: str | Path, *, cpu: bool
     """Replay every episode of the recordings; one JSON line per episode is appended to `out` as it
     finishes. A record's `device` is where MJX ran; `replay_device` where the replays ran. `jitter`: see
     replay_against; `only`: replay just the episodes it accepts."""
-    from mjx_tasks import fidelity_record
-
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     records: list[dict] = []
@@ -344,8 +342,6 @@ def main(argv: list[str] | None = None) -> list[dict] | dict:
 
 def record_main(argv: list[str]) -> list[dict]:
     """`fidelity record`: the MJX half, batched per scene (GPU or CPU; needs no LIBERO packages)."""
-    from mjx_tasks import fidelity_record
-
     p = argparse.ArgumentParser(prog="eval.py fidelity record", description=fidelity_record.__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--suite", default="libero_spatial")

@@ -3,7 +3,7 @@
 The GPU machine has no LIBERO / robosuite, so the fidelity check is split in two: this module runs the
 policy (default: the scripted expert) closed loop in the batched MJX env, one batch per scene, and stores
 per episode the actions it applied and what the comparison needs from every step (EEF position, free
-objects' positions, goal atoms, the contact term of every goal atom); `mjx_tasks.fidelity replay` then
+objects' positions, goal atoms, the contact term of every goal atom); `python eval.py fidelity replay` then
 replays the actions open loop in the reference LIBERO env on CPU and compares. Nothing here imports LIBERO.
 
 Row 0 of every trajectory is the settled state (LIBERO's 10 no-op steps after loading the init state),
@@ -31,6 +31,10 @@ import numpy as np
 
 from mjx_tasks.sim import predicates
 from mjx_tasks.sim.policy import policy_obs, query, random_policy, zero_policy
+from mjx_tasks.assets.tasks import load_task
+from mjx_tasks.expert import expert
+from mjx_tasks.sim.batched import BatchedEnv
+from mjx_tasks.sim.env import EnvConfig, LiberoEnv
 
 FORMAT = "effvla-fidelity-record/1"
 BLOCK_STEPS = 8   # control steps per jitted call (one host sync per block)
@@ -101,8 +105,6 @@ def make_readout(env) -> Callable[[Any], dict[str, jax.Array]]:
 def make_policy(name: str, env):
     """The policy whose actions are recorded: the scripted expert, or a zero / random baseline."""
     if name == "expert":
-        from mjx_tasks.expert import expert
-
         return expert.expert_policy(env)
     if name in ("zero", "random"):
         return {"zero": zero_policy, "random": random_policy}[name]()
@@ -149,9 +151,6 @@ def record_scene(suite: str, jobs: Sequence[tuple[int, int]], *, steps: int | No
                  source: str = "expert", seed: int = 0, log: Callable[[str], None] = _log, env=None) -> list[Episode]:
     """Episodes (task, init index) of one scene in one batch of len(jobs) worlds (`env`: a LiberoEnv of
     len(jobs) worlds holding these tasks, to reuse one already built)."""
-    from mjx_tasks.sim.batched import BatchedEnv
-    from mjx_tasks.sim.env import EnvConfig, LiberoEnv
-
     n = len(jobs)
     t0 = time.perf_counter()
     if env is None:
@@ -239,8 +238,6 @@ def record_scene(suite: str, jobs: Sequence[tuple[int, int]], *, steps: int | No
 
 def scene_groups(suite: str, jobs: Sequence[tuple[int, int]]) -> list[list[tuple[int, int]]]:
     """Jobs grouped by scene (an env holds one scene), in first-seen order."""
-    from mjx_tasks.assets.tasks import load_task
-
     groups: dict[str, list[tuple[int, int]]] = {}
     for job in jobs:
         groups.setdefault(load_task(suite, job[0])["scene"], []).append(job)

@@ -16,9 +16,12 @@ import numpy as np
 
 from mjx_tasks.sim import predicates
 from mjx_tasks.assets import paths
-from mjx_tasks.fidelity_record import free_bodies
-from mjx_tasks.fidelity_trace import ACTION_DIM, ActionSource, Readout, Trace, check_actions, named_id, stack_rows
+from mjx_tasks.fidelity.record import free_bodies
+from mjx_tasks.fidelity.trace import ACTION_DIM, ActionSource, Readout, Trace, check_actions, named_id, stack_rows
 from mjx_tasks.assets.suites import SETTLE_ACTION, SETTLE_STEPS
+from mjx_tasks.assets import reference, scene
+from mjx_tasks.sim.cpu_reference import CpuOSCEnv
+from mjx_tasks.sim.env import EnvConfig, LiberoEnv
 
 
 class MjxRunner:
@@ -107,8 +110,6 @@ def with_solver(model: mujoco.MjModel, solver: mujoco.mjtSolver) -> mujoco.MjMod
 def run_cpu(model: mujoco.MjModel, robot: dict, spec: dict, objects: Sequence[str], flat_state: np.ndarray,
             actions: np.ndarray, sim: str = "cpu") -> Trace:
     """Replay in CpuOSCEnv (float64 CPU MuJoCo + our controller) on `model` with the task's fixture poses."""
-    from mjx_tasks.sim.cpu_reference import CpuOSCEnv
-
     actions = check_actions(actions)
     t0 = time.perf_counter()
     env = CpuOSCEnv(model, robot, spec.get("fixture_poses"))
@@ -127,8 +128,6 @@ class ReferenceRunner:
     """The reference LIBERO `ControlEnv` of one task, reused across replays (each replay resets it)."""
 
     def __init__(self, suite: str, task: int):
-        from mjx_tasks.assets import reference
-
         self.suite, self.task = suite, task
         self.env, info = reference.make_env(suite, task)
         self.init_states = np.asarray(info["init_states"], np.float64)
@@ -141,8 +140,6 @@ class ReferenceRunner:
         """LIBERO's protocol, then `actions`. `expected_body_pose` = (body_pos, body_quat) of our model with
         the task's fixture poses: the reference's must match (fixtures it drew elsewhere are overwritten with
         ours and listed in the trace's extra["fixtures_copied"]; any other body differing is an error)."""
-        from mjx_tasks.assets import reference
-
         actions = check_actions(actions)
         e = self.env.env
         t0 = time.perf_counter()
@@ -194,8 +191,6 @@ def _match_bodies(m: mujoco.MjModel, pos: np.ndarray, quat: np.ndarray, fixtures
 @functools.lru_cache(maxsize=2)
 def raw_model(scene_id: str) -> mujoco.MjModel | None:
     """The scene compiled from its exported XML without our edits (None where only the bundle travelled)."""
-    from mjx_tasks.assets import scene
-
     xml = paths.scene_dir() / scene_id / "scene.xml"
     return scene.build_model(xml.read_text(), scene.RAW) if xml.exists() else None
 
@@ -211,6 +206,4 @@ def body_pose_with_fixtures(m: mujoco.MjModel, fixtures: dict) -> tuple[np.ndarr
 @functools.lru_cache(maxsize=4)
 def runner_for(suite: str, task: int) -> MjxRunner:
     """A one-world MJX runner of a task, kept per process: its jitted functions compile once."""
-    from mjx_tasks.sim.env import EnvConfig, LiberoEnv
-
     return MjxRunner(LiberoEnv(EnvConfig(suite=suite, tasks=(task,)), num_worlds=1), task)

@@ -12,11 +12,12 @@ import mujoco
 import numpy as np
 
 from mjx_tasks.sim import predicates
-from mjx_tasks.fidelity_record import free_bodies
-from mjx_tasks.fidelity_trace import ACTION_DIM, ActionSource, check_actions, named_id
+from mjx_tasks.fidelity.record import free_bodies
+from mjx_tasks.fidelity.trace import ACTION_DIM, ActionSource, check_actions, named_id
+from mjx_tasks.expert import expert
 
 if TYPE_CHECKING:  # the runner calls the sources, the sources only name it
-    from mjx_tasks.fidelity_sims import MjxRunner
+    from mjx_tasks.fidelity.sims import MjxRunner
 
 
 @dataclass
@@ -157,8 +158,6 @@ class ExpertSource:
 
 @functools.lru_cache(maxsize=4)
 def _expert_fns(runner: MjxRunner):
-    from mjx_tasks.expert import expert
-
     env = runner.env
     spec, goals = expert.expert_policy(env), env.goals
 
