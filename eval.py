@@ -11,7 +11,7 @@
 
 Policies: expert (privileged scripted expert), zero, random, ckpt:PATH (an effvla_jax checkpoint),
 SUBSTRATE:SCALE (a randomly initialised effvla_jax substrate, e.g. effvla:sim, for timing a model in the
-loop), package.module:callable (numpy in / numpy out, see mjx_tasks/external_policy.py).
+loop), package.module:callable (numpy in / numpy out, see mjx_tasks/eval/external_policy.py).
 Observation conventions: --obs-format (mjx_tasks/sim/obs_format.py: orientation, size, proprio layout).
 
 Results go to runs/<name>/ (default name from grid, policy and seed): config.json, cells.jsonl (one line
@@ -105,7 +105,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
 
 def resolve_grid(a: argparse.Namespace, gpu: bool) -> dict:
     """The grid from the flags, validated (ValueError with a clear message on bad input)."""
-    from mjx_tasks import grid
+    from mjx_tasks.eval import grid
     from mjx_tasks.assets.suites import EVAL_SUITES, get_suite, parse_tasks
     from perturbations import cells as pcells
 
@@ -207,18 +207,18 @@ def policy_factory(name: str, obs_format: str | None, replan: int | None, seed: 
     from effvla_jax.policy import SUBSTRATES
 
     if kind == "ckpt" or kind in SUBSTRATES:
-        from effvla_jax import sim_policy
+        from mjx_tasks.eval import effvla_policy
 
         if kind == "ckpt":
             from effvla_jax import checkpoint
 
             params, cfg, _ = checkpoint.load(resolve_checkpoint(rest))
         else:
-            params, cfg = sim_policy.random_init(kind, rest, seed)
+            params, cfg = effvla_policy.random_init(kind, rest, seed)
         fmt = fmt_lib.parse(obs_format or "effvla", size=None if obs_format else cfg.vision.image_size)
-        spec = sim_policy.sim_policy(params, cfg, fmt, name=name, replan=replan)
+        spec = effvla_policy.sim_policy(params, cfg, fmt, name=name, replan=replan)
         return (lambda env: spec), fmt
-    from mjx_tasks import external_policy
+    from mjx_tasks.eval import external_policy
 
     fmt = fmt_lib.parse(obs_format or "libero")
     obj = external_policy.load(name)
@@ -229,7 +229,7 @@ def policy_factory(name: str, obs_format: str | None, replan: int | None, seed: 
 def default_run_name(g: dict, policy: str, seed: int) -> str:
     """runs/<name> of a grid: its kind, suites and (perturbed) axes and levels, the policy and seed, so
     that two different grids never meet in one directory and the same command finds its own again."""
-    from mjx_tasks import grid
+    from mjx_tasks.eval import grid
 
     kind = "smoke" if g["smoke"] else ("libero" if g["axes"] == [grid.NONE_AXIS] else "plus")
     suites = "_".join(s.removeprefix("libero_") for s in g["suites"])
@@ -319,7 +319,7 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
             raise SystemExit(f"eval.py: bad {flag} {v}")
     if a.rerun is not None and not a.rerun.endswith(".rrd"):
         raise SystemExit(f"eval.py: --rerun wants a PATH.rrd, got {a.rerun!r}")
-    from mjx_tasks import engine, grid, tables
+    from mjx_tasks.eval import engine, grid, tables
     from mjx_tasks.assets.paths import git_commit
 
     name = a.name or default_run_name(g, a.policy, a.seed)
@@ -333,7 +333,7 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
     store.open(config)
     rr = None
     if a.rerun:
-        from mjx_tasks import rerun_log
+        from mjx_tasks.eval import rerun_log
 
         rr = rerun_log.open_recording(Path(a.rerun))
     cfg = engine.EngineConfig(cells=g["cells"], seed=a.seed, max_steps=g["max_steps"], max_worlds=g["max_worlds"],

@@ -7,7 +7,7 @@ A suite whose scenes do not fit one device call (libero_object: one scene per ta
 `eval.py --tasks A-B --episodes-per-cell 7*(B-A+1)` calls; perturbations are keyed by (seed, task,
 episode index), so the pooled cells are the cells a single run over all tasks gives. Each output line is
 one (suite, axis, level) cell with the pooled episodes and success rate; a task present in two runs of
-one cell is an error (it would count twice). Prints eval.py's two tables (mjx_tasks.tables) of the pool.
+one cell is an error (it would count twice). Prints eval.py's two tables (mjx_tasks.eval.tables) of the pool.
 """
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from mjx_tasks import tables  # noqa: E402
+from mjx_tasks.eval import tables  # noqa: E402
 
 
 def load_cells(run_dirs: list[Path]) -> list[dict]:

@@ -2,7 +2,7 @@
 
 The conventions here are the contract between training and evaluation (a checkpoint's meta records
 them, see `obs_meta`); the eval adapter must build observations with the same functions:
-- instruction -> `encode_instructions(cfg, texts)`, which is effvla_jax.sim_policy's (Qwen2.5 ChatML
+- instruction -> `encode_instructions(cfg, texts)`, which is effvla_jax.prompt's (Qwen2.5 ChatML
   with the default system turn, cut / right-padded to cfg.max_text_tokens, ids folded into toy vocabs).
 - actions: by default (`none`) the expert's env actions as they are (in [-1, 1]), so eval needs no
   post-processing; `q99` min-max normalises dims 0-5 between the corpus' 1st / 99th percentiles
@@ -22,7 +22,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from effvla_jax import policy
+from effvla_jax import policy, prompt
 
 __all__ = ["ActionNorm", "encode_instructions", "batch_frames", "Batcher", "obs_meta", "fast_ids_host"]
 
@@ -40,10 +40,8 @@ class Frames(Protocol):
 
 def encode_instructions(cfg: policy.PolicyConfig, texts: list[str]) -> tuple[np.ndarray, np.ndarray]:
     """(tokens int32 [n, T], mask bool [n, T]) for cfg.max_text_tokens = T: exactly what the
-    evaluation adapter (effvla_jax.sim_policy.encode_instructions) feeds the policy."""
-    from effvla_jax import sim_policy
-
-    out = sim_policy.encode_instructions(cfg, list(texts))
+    evaluation adapter (mjx_tasks.eval.effvla_policy, through prompt.encode_instructions) feeds the policy."""
+    out = prompt.encode_instructions(cfg, list(texts))
     if not out["token_mask"].any(axis=1).all():
         raise ValueError("an instruction encodes to no tokens")
     return out["tokens"], out["token_mask"]
@@ -106,7 +104,7 @@ def obs_meta(cfg: policy.PolicyConfig, norm: ActionNorm, cameras: tuple[str, ...
     """What an evaluator needs to feed this policy; stored in the checkpoint meta under 'obs'."""
     return {"cameras": list(cameras), "image_size": cfg.vision.image_size, "demo_image_size": demo_image_size,
             "resize": "linear antialiased, no crop at eval", "proprio": "mjx_tasks.expert.demos.proprio_vector",
-            "prompt": "effvla_jax.sim_policy.encode_instructions", "obs_format": "effvla",
+            "prompt": "effvla_jax.prompt.encode_instructions", "obs_format": "effvla",
             "action_norm": norm.to_meta(), "chunk": cfg.chunk}
 
 

@@ -9,7 +9,7 @@ most of its optimiser traffic. A token map keeps the ids a corpus uses:
 
 The map is part of the model: `PolicyConfig.token_map` holds `ids` (so a checkpoint's config.json
 stores it), the language config's vocab_size is `1 + len(ids)` (plus FAST's ids after it), and the
-tokenizer adapter (`sim_policy.encode_instructions`) applies `compact` after the ChatML prompt is
+tokenizer adapter (`prompt.encode_instructions`) applies `compact` after the ChatML prompt is
 built. The `sim` map ships as data (`effvla_jax/data/sim_vocab.json`, written by
 `python tools/make_sim_vocab.py` from the task instructions; tests/model/test_vocab.py checks it is
 current and covers every instruction of the evaluation suites).

@@ -77,7 +77,7 @@ def test_ckpt_policy_accepts_a_run_directory(tmp_path, capsys):
 
 
 def test_ctrl_c_says_what_was_saved(tmp_path, monkeypatch):
-    from mjx_tasks import engine
+    from mjx_tasks.eval import engine
 
     def interrupted(cfg, factory, store, extra, runtimes):
         store.append({"cell": "libero_spatial/none/0", "successes": 1})

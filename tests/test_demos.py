@@ -146,7 +146,7 @@ def test_generate_short_mjx(tmp_path):
 
 def test_demo_frames_are_what_the_eval_adapter_feeds(spatial_reset, spatial_benv):
     """The demo writer's images and proprio of a state equal what the evaluation adapter
-    (effvla_jax.sim_policy through obs_format 'effvla' at the model's 128 px) builds from it:
+    (mjx_tasks.eval.effvla_policy through obs_format 'effvla' at the model's 128 px) builds from it:
     same orientation, size, camera order and proprio layout, bit for bit."""
     import jax.numpy as jnp
 

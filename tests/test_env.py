@@ -13,7 +13,7 @@ import pytest
 from mjx_tasks.sim import cpu_reference
 from mjx_tasks.sim.batched import check_actions
 from mjx_tasks.sim.env import EnvConfig, LiberoEnv, put_warp_model
-from mjx_tasks.rollout import run_episodes
+from mjx_tasks.eval.rollout import run_episodes
 from mjx_tasks.sim.policy import PolicySpec, policy_obs
 from mjx_tasks.assets.suites import SETTLE_ACTION
 
@@ -194,7 +194,7 @@ def test_simulator_math_uses_full_float32_matmuls(spatial_env, spatial_reset):
     (mjx_tasks/sim/precision.py): every dot_general they lower to asks for HIGHEST precision."""
     import re
 
-    from mjx_tasks import rollout
+    from mjx_tasks.eval import rollout
     from mjx_tasks.expert import expert
     from mjx_tasks.sim.batched import BatchedEnv
 

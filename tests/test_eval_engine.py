@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import eval as eval_cli
-from mjx_tasks import engine
+from mjx_tasks.eval import engine
 
 GRID = ["--suites", "libero_spatial", "--tasks", "0,1", "--axes", "none,camera", "--levels", "2",
         "--episodes", "1", "--max-steps", "8", "--max-worlds", "2", "--policy", "random", "--seed", "3", "--quiet"]

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import eval as eval_cli
-from effvla_jax import checkpoint, sim_policy
-from mjx_tasks import external_policy
+from effvla_jax import checkpoint
+from mjx_tasks.eval import effvla_policy, external_policy
 from mjx_tasks.sim import obs_format
 
 
@@ -24,7 +24,7 @@ def _env_obs(n: int, size: int) -> dict:
 
 
 def test_checkpoint_and_random_init_policies(tmp_path):
-    params, cfg = sim_policy.random_init("effvla", "tiny", seed=1)
+    params, cfg = effvla_policy.random_init("effvla", "tiny", seed=1)
     ckpt = tmp_path / "ckpt"
     checkpoint.save(ckpt, params, cfg, {"note": "test"})
     factory, fmt = eval_cli.policy_factory(f"ckpt:{ckpt}", None, None, 0)
@@ -39,13 +39,13 @@ def test_checkpoint_and_random_init_policies(tmp_path):
     a = np.asarray(act(spec.params, obs, jax.random.PRNGKey(0)))
     assert a.shape == (2, cfg.chunk, 7) and np.isfinite(a).all() and np.abs(a).max() <= 1.0
     # the checkpointed model is the model: same actions as the in-memory params
-    direct = sim_policy.sim_policy(params, cfg)
+    direct = effvla_policy.sim_policy(params, cfg)
     np.testing.assert_allclose(a, np.asarray(act(direct.params, obs, jax.random.PRNGKey(0))), atol=1e-6)
     # the instruction reaches the model
     other = {**obs, **{k: jnp.asarray(v) for k, v in spec.encode(texts[::-1]).items()}}
     assert not np.allclose(a, np.asarray(act(spec.params, other, jax.random.PRNGKey(0))))
     with pytest.raises(ValueError, match="px"):
-        sim_policy.sim_policy(params, cfg, obs_format.parse("libero"))
+        effvla_policy.sim_policy(params, cfg, obs_format.parse("libero"))
 
 
 class _Numpy:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import eval as eval_cli
-from mjx_tasks import grid, tables
+from mjx_tasks.eval import grid, tables
 from mjx_tasks.sim import obs_format
 
 

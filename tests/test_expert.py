@@ -296,7 +296,7 @@ def test_cpu_rollout_closes_the_microwave():
 def test_mjx_rollout_reaches_the_bowl(spatial_env):
     """The same expert, batched and jitted inside the MJX rollout: two worlds of different tasks of one
     scene in one batch, the policy state carried through the scan (no host round trips within a call)."""
-    from mjx_tasks import rollout
+    from mjx_tasks.eval import rollout
     from mjx_tasks.sim.policy import policy_obs
     from mjx_tasks.sim.batched import BatchedEnv
 

@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> dict:
     ids = texts_ids(texts)
     doc = {"about": "Qwen2.5 ids kept by the sim scale (effvla_jax/vocab.py): compact id i + 1 = ids[i], "
                     "0 = any other id. Built by tools/make_sim_vocab.py from the texts below, each tokenised "
-                    "as effvla_jax.sim_policy.encode_instructions does (ChatML, default system turn).",
+                    "as effvla_jax.prompt.encode_instructions does (ChatML, default system turn).",
            "suites": list(SUITES), "rewrites": "perturbations/data/language.json",
            "size": vocab.size(ids), "ids": list(ids), "texts": texts}
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)

@@ -3,6 +3,7 @@ LIBERO asset packages (e.g. the GPU machine, whose calls carry at most 64 MiB), 
 
     python -m mjx_tasks.assets.carry pack --suites libero_spatial --out .carry/libero_spatial.tar.xz
     python -m mjx_tasks.assets.carry unpack .carry/libero_spatial.tar.xz
+    python -m mjx_tasks.eval.carry pack --suites libero_spatial --axes all --out .carry/libero_spatial-plus.tar.xz
 
 A pack holds, per task, its JSON and init states, and per scene its robot.json and compact bundle (MJB
 with the default edits): everything `LiberoEnv` reads. The raw scene XML stays behind.
@@ -15,6 +16,7 @@ import json
 import lzma
 import tarfile
 from pathlib import Path
+from typing import Callable
 
 from mjx_tasks.assets import paths, scene
 from mjx_tasks.assets.export import export_task
@@ -60,7 +62,9 @@ def unpack(archive: Path) -> Path:
     return root
 
 
-def main(argv: list[str] | None = None) -> None:
+def main(argv: list[str] | None = None, axes_edits: Callable[[str], dict] | None = None) -> None:
+    """The CLI. `axes_edits` maps an --axes value to the SceneEdits fields those LIBERO-Plus axes need; the
+    assets import no perturbation code, so it is passed in (perturbations.cells, by mjx_tasks.eval.carry)."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
     pk = sub.add_parser("pack")
@@ -69,16 +73,17 @@ def main(argv: list[str] | None = None) -> None:
     pk.add_argument("--out", required=True, type=Path)
     pk.add_argument("--axes", default=None,
                     help="pack the bundles built with the scene edits these LIBERO-Plus axes need (e.g. 'all'; "
-                         "perturbations.cells.env_requirements) instead of the default ones")
+                         "perturbations.cells.env_requirements; run it as python -m mjx_tasks.eval.carry) "
+                         "instead of the default ones")
     up = sub.add_parser("unpack")
     up.add_argument("archive", type=Path)
     a = p.parse_args(argv)
     if a.cmd == "pack":
         edits = scene.DEFAULT_EDITS
         if a.axes:
-            from perturbations import cells
-
-            edits = scene.SceneEdits(**cells.env_requirements(cells.parse_axes(a.axes))["edits"])
+            if axes_edits is None:
+                p.error("--axes needs the perturbation axes: run python -m mjx_tasks.eval.carry pack ... --axes ...")
+            edits = scene.SceneEdits(**axes_edits(a.axes))
         sizes = pack(a.suites.split(","), a.out, edits)
         for sid, n in sizes.items():
             print(f"{sid}: bundle {n / 2**20:.1f} MiB")

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from effvla_jax import checkpoint, policy, scales, sim_policy, vocab
+from effvla_jax import checkpoint, policy, prompt, scales, vocab
 from effvla_jax.tokenizer import QwenTokenizer
 from perturbations import language
 
@@ -36,7 +36,7 @@ def test_every_eval_instruction_and_rewrite_is_covered(doc, tok):
         for i in range(len(tasks)):
             pool = language.pool(suite, i)
             assert set(pool) <= texts, f"{suite} task {i}: rewrites missing from the sim map"
-            enc = sim_policy.encode_instructions(cfg, pool)
+            enc = prompt.encode_instructions(cfg, pool)
             ids, mask = enc["tokens"], enc["token_mask"]
             assert (ids[mask] != vocab.UNKNOWN).all() and ids.max() < cfg.language.vocab_size
             # Back to Qwen ids: exactly the ChatML prompt, cut to max_text_tokens.
@@ -83,6 +83,6 @@ def test_map_travels_with_the_checkpoint(tmp_path, tok):
     path = checkpoint.save(tmp_path / "ck", params, cfg, {"step": 0})
     _, back, _ = checkpoint.load(path)
     assert back.token_map == ids and isinstance(back.token_map, tuple) and hash(back) == hash(cfg)
-    enc = sim_policy.encode_instructions(back, ["pick up the bowl", "pick up the plate"])
+    enc = prompt.encode_instructions(back, ["pick up the bowl", "pick up the plate"])
     assert (enc["tokens"][0][enc["token_mask"][0]] != 0).all()
     assert (enc["tokens"][1][enc["token_mask"][1]] == 0).any()       # "plate" is outside this map

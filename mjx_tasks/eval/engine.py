@@ -1,5 +1,5 @@
 """Runs an evaluation grid: one env per scene, cells of the scene batched together, one jitted program
-per batch (mjx_tasks.rollout.batch_program), results appended per finished cell, resumable.
+per batch (mjx_tasks.eval.rollout.batch_program), results appended per finished cell, resumable.
 
 Perturbations of a batch: every axis of the grid gets a per-world tree for ALL worlds of the scene's
 batches (the identity where a world belongs to another axis or to the unperturbed cell), and the trees
@@ -23,10 +23,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_tasks import grid as grid_lib
+from mjx_tasks.eval import grid as grid_lib
 from mjx_tasks.assets.progress import Progress
-from mjx_tasks.rollout import batch_program, check_batch, over_devices
+from mjx_tasks.eval.rollout import batch_program, check_batch, over_devices
 from mjx_tasks.sim.policy import PolicySpec
+from mjx_tasks.assets import scene
+from mjx_tasks.assets.tasks import load_task
+from mjx_tasks.eval import rerun_log, video
+from mjx_tasks.sim.batched import BatchedEnv, RenderConfig
+from mjx_tasks.sim.env import EnvConfig, LiberoEnv
+from perturbations import base, cells as pcells
 
 PolicyFactory = Callable[[Any], PolicySpec]   # LiberoEnv -> PolicySpec (the expert's tables depend on the env)
 
@@ -54,8 +60,6 @@ def cell_key(seed: int, cell: grid_lib.Cell) -> jax.Array:
 
 
 def _scene_of(suite: str, task: int) -> str:
-    from mjx_tasks.assets.tasks import load_task
-
     return load_task(suite, task)["scene"]
 
 
@@ -77,8 +81,6 @@ def _merge(acc: dict, tree: dict, mask: np.ndarray) -> dict:
 def batch_perturbation(batch: grid_lib.Batch, cells: list[grid_lib.Cell], axes: list[str], info: Any,
                        seed: int, modes: dict[str, str]) -> tuple[dict, list[str]]:
     """(perturbation pytree [N, ...] for BatchedEnv.reset, each world's instruction)."""
-    from perturbations import cells as pcells
-
     n = batch.num_worlds
     jobs = list(batch.jobs) + [batch.jobs[-1]] * (n - len(batch.jobs))
     pos = np.asarray([batch.scene_tasks.index(j.task) for j in jobs])
@@ -121,11 +123,6 @@ class SceneRuntime:
 
 def build_scene(cfg: EngineConfig, suite: str, scene_tasks: tuple[int, ...], worlds_per_device: int,
                 axes: list[str], policy_factory: PolicyFactory) -> SceneRuntime:
-    from mjx_tasks.assets import scene
-    from mjx_tasks.sim.batched import BatchedEnv, RenderConfig
-    from mjx_tasks.sim.env import EnvConfig, LiberoEnv
-    from perturbations import base, cells as pcells
-
     req = pcells.env_requirements(axes, cfg.modes) if axes else {"edits": {}, "render": {}, "image_transform": None}
     env = LiberoEnv(EnvConfig(suite=suite, tasks=scene_tasks, edits=scene.SceneEdits(**req["edits"])),
                     num_worlds=worlds_per_device)
@@ -318,7 +315,6 @@ def _write_recordings(cfg: EngineConfig, rt: SceneRuntime, b: grid_lib.Batch, ce
     """Trace columns are (device, local position) pairs: device-major over `local`."""
     import mujoco
 
-    from mjx_tasks import rerun_log, video
 
     m = rt.env.mj_model
     names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, i) or f"body{i}" for i in range(m.nbody)]

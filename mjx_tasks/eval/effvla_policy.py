@@ -3,10 +3,10 @@
 - images: agentview + wrist through `mjx_tasks.sim.obs_format` (default `effvla`: upright, at the model's
   vision image size), uint8 [B, 2, S, S, 3];
 - proprio: the format's layout (eef8 = eef pos, axis-angle, gripper qpos: the model's proprio_dim 8);
-- tokens: the world's instruction (the language axis's rewrite where there is one) as Qwen2.5 ChatML
-  (`QwenTokenizer.chat_prompt`), through cfg.token_map where the model has a reduced vocabulary
-  (effvla_jax/vocab.py), right-padded / cut to cfg.max_text_tokens, tokenised once per batch on
-  the host and carried through the rollout as per-world arrays;
+- tokens: the world's instruction (the language axis's rewrite where there is one) encoded by
+  effvla_jax.prompt.encode_instructions (Qwen2.5 ChatML, `QwenTokenizer.chat_prompt`, through cfg.token_map
+  where the model has a reduced vocabulary, effvla_jax/vocab.py; right-padded / cut to cfg.max_text_tokens),
+  tokenised once per batch on the host and carried through the rollout as per-world arrays;
 - actions: the chunk, clipped to the env's [-1, 1].
 The whole model runs inside the jitted rollout, with the simulator.
 """
@@ -17,37 +17,12 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from effvla_jax import policy as policy_lib
-from effvla_jax import vocab as vocab_lib
+from effvla_jax.prompt import encode_instructions
+from effvla_jax.scales import make_config
 from mjx_tasks.sim import obs_format
 from mjx_tasks.sim.policy import PolicySpec
-
-
-@functools.lru_cache(maxsize=1)
-def _tokenizer():
-    from effvla_jax.tokenizer import QwenTokenizer
-
-    return QwenTokenizer.load()
-
-
-def encode_instructions(cfg: policy_lib.PolicyConfig, instructions: list[str]) -> dict[str, np.ndarray]:
-    """[N] instructions -> {"tokens": int32 [N, T], "token_mask": bool [N, T]}, T = cfg.max_text_tokens."""
-    tok = _tokenizer()
-    T, vocab = cfg.max_text_tokens, cfg.language.vocab_size
-    ids = np.zeros((len(instructions), T), np.int32)
-    mask = np.zeros((len(instructions), T), bool)
-    for i, text in enumerate(instructions):
-        t = tok.chat_prompt(text)[:T]
-        if cfg.token_map is not None:
-            # A reduced vocabulary (effvla_jax.vocab, e.g. the sim scale's): Qwen ids -> compact ids.
-            t = vocab_lib.compact(cfg.token_map, t).tolist()
-        elif vocab < len(tok):
-            # Test-sized models (scales.py `tiny`) have a toy vocabulary; fold ids into it.
-            t = [x % vocab for x in t]
-        ids[i, :len(t)], mask[i, :len(t)] = t, True
-    return {"tokens": ids, "token_mask": mask}
 
 
 def sim_policy(params: Any, cfg: policy_lib.PolicyConfig, fmt: obs_format.ObsFormat | None = None,
@@ -77,7 +52,5 @@ def sim_policy(params: Any, cfg: policy_lib.PolicyConfig, fmt: obs_format.ObsFor
 def random_init(substrate: str, scale: str, seed: int = 0, **overrides: Any
                 ) -> tuple[Any, policy_lib.PolicyConfig]:
     """(params, cfg) of a randomly initialised substrate at a scale (timing runs: a model in the loop)."""
-    from effvla_jax.scales import make_config
-
     cfg = make_config(substrate, scale, **overrides)
     return jax.jit(lambda k: policy_lib.create(k, cfg))(jax.random.PRNGKey(seed)), cfg

@@ -1,6 +1,6 @@
 """Episode videos: mp4 (OpenCV) of the recorded cameras side by side, the instruction and the outcome drawn on.
 
-Frames come from the rollout trace (mjx_tasks.rollout.batch_program `record=`): one per control step
+Frames come from the rollout trace (mjx_tasks.eval.rollout.batch_program `record=`): one per control step
 (20 Hz), the images the policy saw (sensor noise included). The video stops a second after the episode ends.
 """
 from __future__ import annotations
