@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from effvla_jax import language, vector_pack, vision
+from effvla_jax import fast_tokenizer, language, vector_pack, vision
 from effvla_jax.heads import fast as fast_head
 from effvla_jax.heads import flow, kvshare
 from effvla_jax.heads import mlp as mlp_head
@@ -397,7 +397,6 @@ def _fast_tables(cfg: PolicyConfig):
     if cfg.fast_tokenizer is None:
         raise ValueError("policy: the FAST substrate needs a fitted tokenizer: "
                          "cfg = policy.with_fast_tokenizer(cfg, fast_tokenizer.fit(chunks, cfg.fast))")
-    from effvla_jax import fast_tokenizer
     return fast_tokenizer.tables(cfg.fast_tokenizer.tok)
 
 
@@ -424,7 +423,6 @@ def act(params: Params, cfg: PolicyConfig, obs: dict, key: jax.Array) -> tuple[j
         chunk = flow.sample(p["head"], cfg.head, cfg.language, kv, valid, key, cfg.action_dim,
                             _proprio(cfg, obs))
     else:
-        from effvla_jax import fast_tokenizer
         tables = _fast_tables(cfg)
         offset, V, eos = cfg.fast_ids()
         ids, ok, steps = fast_head.greedy_decode(p["language"], cfg.language, embeds, positions, valid,

@@ -28,6 +28,7 @@ import dataclasses
 from typing import Any
 
 from effvla_jax import vocab
+from effvla_jax.fast_tokenizer import FastConfig
 from effvla_jax.heads.common import HeadConfig
 from effvla_jax.language import LanguageConfig
 from effvla_jax.policy import HEAD_KIND, SUBSTRATES, VLM_INIT, PolicyConfig
@@ -83,8 +84,6 @@ def _fast_kwargs(A: str, L: str) -> dict:
 
 
 def _fast_vocab(A: str, L: str) -> int:
-    from effvla_jax.fast_tokenizer import FastConfig
-
     return _fast_kwargs(A, L).get("vocab_size", FastConfig.vocab_size)
 
 
@@ -163,7 +162,6 @@ def make_config(substrate: str, scale: str = "l/l/l", *, attn_impl: str | None =
                                   scale=V if V == L == A and V in OURS else f"{V}/{L}/{A}",
                                   token_map=token_map)
     if substrate == "fast":
-        from effvla_jax.fast_tokenizer import FastConfig
         chunk = overrides.get("chunk", 8)
         action_dim = overrides.get("action_dim", 7)
         fields["fast"] = FastConfig(chunk=chunk, action_dim=action_dim, **_fast_kwargs(A, L))

@@ -22,7 +22,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from effvla_jax import policy, prompt
+from effvla_jax import fast_tokenizer, policy, prompt
 
 __all__ = ["ActionNorm", "encode_instructions", "batch_frames", "Batcher", "obs_meta", "fast_ids_host"]
 
@@ -110,8 +110,6 @@ def obs_meta(cfg: policy.PolicyConfig, norm: ActionNorm, cameras: tuple[str, ...
 
 def fast_ids_host(cfg: policy.PolicyConfig, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """FAST ids [B, M] + mask of normalised chunks (host BPE; long sequences truncated to M)."""
-    from effvla_jax import fast_tokenizer
-
     if cfg.fast_tokenizer is None:
         raise ValueError("FAST needs a fitted tokenizer on the config")
     M = cfg.fast.max_tokens

@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mjx_tasks.assets import paths, scene_distractors
 from perturbations import background, base, camera, init, language, layout, light, noise
 
 AXES: dict[str, ModuleType] = {"camera": camera, "init": init, "noise": noise, "light": light,
@@ -110,8 +111,6 @@ def env_requirements(axes: Sequence[str], modes: dict[str, str] | None = None) -
 @functools.lru_cache(maxsize=8)
 def _stored_states(scene: base.SceneInfo) -> np.ndarray:
     """[T, E, 1 + nq + nv] the tasks' stored init states, widened to the scene model (distractors)."""
-    from mjx_tasks.assets import paths, scene_distractors
-
     states = [scene_distractors.pad_states(np.load(paths.task_dir(scene.suite) / f"{t:02d}_init.npy"),
                                            scene.mj_model) for t in scene.task_ids]
     n = min(len(s) for s in states)

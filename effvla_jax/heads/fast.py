@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from effvla_jax import language
+from effvla_jax import fast_tokenizer, language
 from effvla_jax.heads.common import HeadConfig, Params, mlp2_init
 
 
@@ -97,8 +97,6 @@ def encode_actions(tok: FrozenTokenizer, fast_cfg: Any, actions: jax.Array) -> t
 
     Returns ids [B, M] int32 and mask [B, M] bool; sequences longer than M are truncated.
     """
-    from effvla_jax import fast_tokenizer
-
     B = actions.shape[0]
     M = fast_cfg.max_tokens
 
@@ -229,8 +227,6 @@ _SYNTH: dict[Any, Any] = {}
 
 def synthetic_tokenizer(fast_cfg: Any) -> Any:
     """A FAST tokenizer fitted on `synthetic_chunks` (cached per FastConfig)."""
-    from effvla_jax import fast_tokenizer
-
     if fast_cfg not in _SYNTH:
         _SYNTH[fast_cfg] = fast_tokenizer.fit(synthetic_chunks(fast_cfg), fast_cfg)
     return _SYNTH[fast_cfg]
