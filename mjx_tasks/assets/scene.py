@@ -13,7 +13,7 @@ task is about unchanged:
   welded to the world, and placed fixtures do not touch); it guards against fixture-fixture
   interpenetration when fixtures are moved (unplaced, they overlap: 216 of libero_spatial's 303
   contacts), and it keeps MJX's collision pair list free of pairs that never matter.
-  tests/test_scene_edits.py checks that all three edits leave robot and object trajectories unchanged.
+  tests/assets/test_scene_edits.py checks that all three edits leave robot and object trajectories unchanged.
 A bundle is the compiled result saved as MJB, cached per (scene, edits): it loads without the LIBERO
 asset packages, so it is what travels to the GPU machine.
 """

@@ -3,7 +3,7 @@
 robosuite's OSC reads, at every 2 ms substep and after a fresh `mj_forward`: the end-effector site
 pose, its Jacobian, the joint-space mass matrix of the arm and `qfrc_bias` (gravity + Coriolis). The
 robot is a fixed-base tree of ~15 bodies, so these are cheap to compute here exactly, with no second
-physics forward pass per substep. `tests/test_arm.py` checks every quantity against CPU MuJoCo.
+physics forward pass per substep. `tests/sim/test_arm.py` checks every quantity against CPU MuJoCo.
 
 Conventions follow MuJoCo's `mj_kinematics`: body frame = parent frame * (body_pos, body_quat); a hinge
 rotates the body about its axis through the joint anchor by (q - qpos0); a slide translates along it.

@@ -2,8 +2,8 @@
 
 This is LIBERO's simulator loop without robosuite or LIBERO: it needs only `mujoco` and `numpy` and a
 compiled scene model (e.g. a bundle MJB), so it runs wherever the batched env runs. It is the CPU
-baseline of the throughput benchmarks and the yardstick for the scene edits (tests/test_scene_edits.py);
-tests/test_cpu_reference.py checks it step for step against the reference `ControlEnv`.
+baseline of the throughput benchmarks and the yardstick for the scene edits (tests/assets/test_scene_edits.py);
+tests/sim/test_cpu_reference.py checks it step for step against the reference `ControlEnv`.
 
 Per 20 Hz control step, 25 substeps of (as robosuite's `base.step` -> `SingleArm.control`):
   mj_forward; on the first substep set the OSC goal from the action; OSC torques from the state just
@@ -34,7 +34,7 @@ _EPS = np.finfo(np.float64).eps * 4.0   # robosuite's transform_utils.EPS
 def _rotation_delta(v: np.ndarray) -> np.ndarray:
     """robosuite's quat2mat(axisangle2quat(v)) with the same rounding: robosuite's (numba-compiled)
     quat2mat keeps the quaternion and its outer product in float32 but forms the diagonal terms
-    1 - a - b in float64. Checked bit for bit against robosuite in tests/test_cpu_reference.py."""
+    1 - a - b in float64. Checked bit for bit against robosuite in tests/sim/test_cpu_reference.py."""
     angle = float(np.linalg.norm(v))
     if angle == 0.0:  # robosuite's math.isclose(angle, 0.0) is exact equality (no abs_tol)
         return np.eye(3)

@@ -5,7 +5,7 @@ resolution) and threaded through the jitted code as `ctx = renderer.rc.pytree()`
 
 Image orientation: row 0 is the top of the image and column 0 its left, as a person sees the scene
 from the camera. robosuite's `agentview_image` (and every LIBERO dataset made with it) is this image
-flipped vertically (OpenGL's bottom-up row order); `tests/test_render.py` checks that relation.
+flipped vertically (OpenGL's bottom-up row order); `tests/sim/test_render.py` checks that relation.
 """
 from __future__ import annotations
 

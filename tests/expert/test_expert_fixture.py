@@ -8,7 +8,7 @@ import numpy as np
 
 from mjx_tasks.expert.cpu import CpuExpert
 
-FIXTURE = Path(__file__).resolve().parent / "fixtures" / "expert_actions.npz"
+FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "expert_actions.npz"
 
 
 def test_cpu_expert_actions_match_the_recorded_fixture_bit_for_bit():

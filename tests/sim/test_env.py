@@ -19,7 +19,7 @@ from mjx_tasks.assets.suites import SETTLE_ACTION
 
 
 def _cpu(env: LiberoEnv, task: int, init: int) -> cpu_reference.CpuOSCEnv:
-    """robosuite's execution model on CPU MuJoCo (tests/test_cpu_reference.py: equal to the reference env)."""
+    """robosuite's execution model on CPU MuJoCo (tests/sim/test_cpu_reference.py: equal to the reference env)."""
     cpu = cpu_reference.CpuOSCEnv(env.mj_model, env.robot, env.specs[task].get("fixture_poses"))
     cpu.reset_to(env.init_states[task, init])
     return cpu
