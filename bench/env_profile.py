@@ -44,13 +44,13 @@ from mujoco.mjx.warp import collision_driver as wp_collision  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from mjx_tasks.sim import arm as arm_lib  # noqa: E402
 from mjx_tasks.assets import paths  # noqa: E402
+from mjx_tasks.assets.suites import get_suite, parse_tasks  # noqa: E402
+from mjx_tasks.sim import arm as arm_lib  # noqa: E402
 from mjx_tasks.sim import controller as osc  # noqa: E402
 from mjx_tasks.sim import env as env_lib  # noqa: E402
 from mjx_tasks.sim.batched import BatchedEnv  # noqa: E402
 from mjx_tasks.sim.env import EnvConfig, LiberoEnv  # noqa: E402
-from mjx_tasks.assets.suites import get_suite, parse_tasks  # noqa: E402
 
 PARTS = ("mjx_shared", "mjx_world", "collision", "controller", "env")
 # (A dense-Jacobian variant segfaults on warp's CPU backend, mujoco 3.17, so it is not offered.)

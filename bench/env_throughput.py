@@ -28,8 +28,8 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from mjx_tasks.sim import cpu_reference  # noqa: E402
 from mjx_tasks.assets import paths, scene  # noqa: E402
+from mjx_tasks.sim import cpu_reference  # noqa: E402
 from mjx_tasks.sim.batched import BatchedEnv, RenderConfig  # noqa: E402
 from mjx_tasks.sim.env import EnvConfig, LiberoEnv  # noqa: E402
 

@@ -23,15 +23,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_tasks.eval import grid as grid_lib
-from mjx_tasks.assets.progress import Progress
-from mjx_tasks.eval.rollout import batch_program, check_batch, over_devices
-from mjx_tasks.sim.policy import PolicySpec
 from mjx_tasks.assets import scene
+from mjx_tasks.assets.progress import Progress
 from mjx_tasks.assets.tasks import load_task
+from mjx_tasks.eval import grid as grid_lib
 from mjx_tasks.eval import rerun_log, video
+from mjx_tasks.eval.rollout import batch_program, check_batch, over_devices
 from mjx_tasks.sim.batched import BatchedEnv, RenderConfig
 from mjx_tasks.sim.env import EnvConfig, LiberoEnv
+from mjx_tasks.sim.policy import PolicySpec
 from perturbations import base, cells as pcells
 
 PolicyFactory = Callable[[Any], PolicySpec]   # LiberoEnv -> PolicySpec (the expert's tables depend on the env)

@@ -20,10 +20,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mjx_tasks.assets.progress import Progress
 from mjx_tasks.sim.batched import BatchedEnv
 from mjx_tasks.sim.env import ACTION_DIM, State
 from mjx_tasks.sim.policy import PolicySpec, policy_obs, query
-from mjx_tasks.assets.progress import Progress
 
 
 def chunk_runner(benv: BatchedEnv, policy: PolicySpec, queries: int = 1) -> Callable[..., tuple[State, Any]]:

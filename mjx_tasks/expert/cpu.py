@@ -19,11 +19,11 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from mjx_tasks.assets import paths, scene
+from mjx_tasks.assets.suites import SETTLE_ACTION, SETTLE_STEPS, get_suite, parse_tasks
+from mjx_tasks.assets.tasks import load_task
 from mjx_tasks.expert import expert, plan as expert_plan, primitives as expert_primitives
 from mjx_tasks.sim import cpu_reference, predicates
-from mjx_tasks.assets import paths, scene
-from mjx_tasks.assets.tasks import load_task
-from mjx_tasks.assets.suites import SETTLE_ACTION, SETTLE_STEPS, get_suite, parse_tasks
 
 
 class CpuExpert:

@@ -26,8 +26,8 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from mjx_tasks.expert import geometry as geo
 from mjx_tasks.assets import paths
+from mjx_tasks.expert import geometry as geo
 
 NONE, PICK, PULL, PUSH, TWIST, DOOR, INSERT = range(7)
 KIND_NAMES = ("none", "pick", "pull", "push", "twist", "door", "insert")

@@ -47,17 +47,17 @@ import jax
 import mujoco
 import numpy as np
 
-from mjx_tasks.fidelity import floor as fidelity_floor
 from mjx_tasks.assets import paths
+from mjx_tasks.fidelity import floor as fidelity_floor
 from mjx_tasks.fidelity.record import Episode, free_bodies
 from mjx_tasks.fidelity.sims import (MjxRunner, ReferenceRunner, body_pose_with_fixtures, raw_model, run_cpu,
                                      runner_for, with_solver)
-from mjx_tasks.fidelity.sources import Recorded, expert_source, probe_factory
-from mjx_tasks.fidelity.trace import EEF_TOL_M, OBJ_TOL_M, ActionSource, Readout, Trace, check_actions, compare
-from mjx_tasks.assets.suites import get_suite, parse_tasks
 from mjx_tasks.assets import scene
+from mjx_tasks.assets.suites import get_suite, parse_tasks
 from mjx_tasks.assets.tasks import load_task
 from mjx_tasks.fidelity import record as fidelity_record
+from mjx_tasks.fidelity.sources import Recorded, expert_source, probe_factory
+from mjx_tasks.fidelity.trace import EEF_TOL_M, OBJ_TOL_M, ActionSource, Readout, Trace, check_actions, compare
 
 
 # ---------------------------------------------------------------------------------------------

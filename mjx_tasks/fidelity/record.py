@@ -29,12 +29,12 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from mjx_tasks.sim import predicates
-from mjx_tasks.sim.policy import policy_obs, query, random_policy, zero_policy
 from mjx_tasks.assets.tasks import load_task
 from mjx_tasks.expert import expert
+from mjx_tasks.sim import predicates
 from mjx_tasks.sim.batched import BatchedEnv
 from mjx_tasks.sim.env import EnvConfig, LiberoEnv
+from mjx_tasks.sim.policy import policy_obs, query, random_policy, zero_policy
 
 FORMAT = "effvla-fidelity-record/1"
 BLOCK_STEPS = 8   # control steps per jitted call (one host sync per block)

@@ -14,12 +14,12 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from mjx_tasks.sim import predicates
 from mjx_tasks.assets import paths
+from mjx_tasks.assets import reference, scene
+from mjx_tasks.assets.suites import SETTLE_ACTION, SETTLE_STEPS
 from mjx_tasks.fidelity.record import free_bodies
 from mjx_tasks.fidelity.trace import ACTION_DIM, ActionSource, Readout, Trace, check_actions, named_id, stack_rows
-from mjx_tasks.assets.suites import SETTLE_ACTION, SETTLE_STEPS
-from mjx_tasks.assets import reference, scene
+from mjx_tasks.sim import predicates
 from mjx_tasks.sim.cpu_reference import CpuOSCEnv
 from mjx_tasks.sim.env import EnvConfig, LiberoEnv
 

@@ -11,10 +11,10 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from mjx_tasks.sim import predicates
+from mjx_tasks.expert import expert
 from mjx_tasks.fidelity.record import free_bodies
 from mjx_tasks.fidelity.trace import ACTION_DIM, ActionSource, check_actions, named_id
-from mjx_tasks.expert import expert
+from mjx_tasks.sim import predicates
 
 if TYPE_CHECKING:  # the runner calls the sources, the sources only name it
     from mjx_tasks.fidelity.sims import MjxRunner

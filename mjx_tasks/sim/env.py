@@ -23,13 +23,13 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from mjx_tasks.assets import paths, scene, scene_distractors
+from mjx_tasks.assets.suites import SETTLE_ACTION, SETTLE_STEPS, get_suite, parse_tasks
+from mjx_tasks.assets.tasks import load_task
 from mjx_tasks.sim import arm as arm_lib
 from mjx_tasks.sim import controller as osc
 from mjx_tasks.sim import predicates
-from mjx_tasks.assets import paths, scene, scene_distractors
 from mjx_tasks.sim.precision import full_f32
-from mjx_tasks.assets.suites import SETTLE_ACTION, SETTLE_STEPS, get_suite, parse_tasks
-from mjx_tasks.assets.tasks import load_task
 
 ACTION_DIM = 7
 # MuJoCo-Warp OverflowType bits that mean lost contacts or constraints: NEFC 1, NJMAX_NNZ 2,

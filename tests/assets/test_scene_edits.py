@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from mjx_tasks.assets import paths, scene
-from mjx_tasks.sim.cpu_reference import PROBE_PLAN, CpuOSCEnv, probe_action
 from mjx_tasks.assets.suites import SETTLE_ACTION, SETTLE_STEPS
+from mjx_tasks.sim.cpu_reference import PROBE_PLAN, CpuOSCEnv, probe_action
 
 # (suite, task, init states): the libero_spatial scene, the libero_goal scene, and a libero_10 scene
 # with another cabinet and a wine rack.

@@ -13,8 +13,8 @@ import pytest
 
 from mjx_tasks.expert import expert, plan as P
 from mjx_tasks.expert import primitives as prim
-from mjx_tasks.expert.geometry import hand_lead
 from mjx_tasks.expert.cpu import CpuExpert
+from mjx_tasks.expert.geometry import hand_lead
 
 _CACHE: dict[tuple[str, int], CpuExpert] = {}
 

@@ -11,10 +11,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjx_tasks.fidelity import floor as fidelity_floor
 from mjx_tasks.assets import paths, scene
-from mjx_tasks.sim.cpu_reference import CpuOSCEnv
 from mjx_tasks.assets.suites import SETTLE_ACTION, SETTLE_STEPS
+from mjx_tasks.fidelity import floor as fidelity_floor
+from mjx_tasks.sim.cpu_reference import CpuOSCEnv
 
 SUITE, TASK, INIT, BOWL = "libero_spatial", 5, 1, "akita_black_bowl_1_main"
 

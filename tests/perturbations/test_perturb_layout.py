@@ -13,10 +13,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjx_tasks.sim import cpu_reference
 from mjx_tasks.assets import paths, scene as scene_lib, scene_distractors
 from mjx_tasks.assets.suites import SETTLE_ACTION
 from mjx_tasks.assets.tasks import scene_info_from_cache
+from mjx_tasks.sim import cpu_reference
 from perturbations import base, layout
 from perturbations.layout_geometry import tables
 

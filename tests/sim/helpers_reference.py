@@ -17,8 +17,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from mjx_tasks.sim import predicates
 from mjx_tasks.assets import paths, reference
+from mjx_tasks.sim import predicates
 
 # One edit: (qpos address, values written there) pairs, applied over a base qpos.
 Edit = tuple[tuple[int, tuple[float, ...]], ...]

@@ -8,9 +8,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjx_tasks.sim import arm as arm_lib
 from mjx_tasks.assets import scene
 from mjx_tasks.assets.export import export_task
+from mjx_tasks.sim import arm as arm_lib
 
 JOINTS = [f"robot0_joint{i}" for i in range(1, 8)] + ["gripper0_finger_joint1", "gripper0_finger_joint2"]
 

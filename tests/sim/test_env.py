@@ -10,12 +10,12 @@ import mujoco
 import numpy as np
 import pytest
 
+from mjx_tasks.assets.suites import SETTLE_ACTION
+from mjx_tasks.eval.rollout import run_episodes
 from mjx_tasks.sim import cpu_reference
 from mjx_tasks.sim.batched import check_actions
 from mjx_tasks.sim.env import EnvConfig, LiberoEnv, put_warp_model
-from mjx_tasks.eval.rollout import run_episodes
 from mjx_tasks.sim.policy import PolicySpec, policy_obs
-from mjx_tasks.assets.suites import SETTLE_ACTION
 
 
 def _cpu(env: LiberoEnv, task: int, init: int) -> cpu_reference.CpuOSCEnv:

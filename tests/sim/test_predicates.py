@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 import helpers_reference as H
-from mjx_tasks.sim import predicates
 from mjx_tasks.assets.suites import EVAL_SUITES, get_suite
+from mjx_tasks.sim import predicates
 
 # (suite, tasks sharing one scene model; the env is built for the first). Together they use every
 # goal predicate of the four evaluation suites (checked by test_scenes_cover_every_goal_predicate).

@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mjx_tasks.sim.render import to_reference_orientation
 from mjx_tasks.assets.suites import SETTLE_ACTION
+from mjx_tasks.sim.render import to_reference_orientation
 
 
 def test_images_shape_dtype_content(spatial_reset):
