@@ -11,8 +11,8 @@
 
 Policies: expert (privileged scripted expert), zero, random, ckpt:PATH (an effvla_jax checkpoint),
 SUBSTRATE:SCALE (a randomly initialised effvla_jax substrate, e.g. effvla:sim, for timing a model in the
-loop), package.module:callable (numpy in / numpy out, see mjx_tasks/external_policy.py).
-Observation conventions: --obs-format (mjx_tasks/obs_format.py: orientation, size, proprio layout).
+loop), package.module:callable (numpy in / numpy out, see mjx_tasks/eval/external_policy.py).
+Observation conventions: --obs-format (mjx_tasks/sim/obs_format.py: orientation, size, proprio layout).
 
 Results go to runs/<name>/ (default name from grid, policy and seed): config.json, cells.jsonl (one line
 per finished cell; re-running the same command resumes and skips finished cells), tables.md (per suite
@@ -75,7 +75,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     pp.add_argument("--policy", default="expert",
                     help="expert | zero | random | ckpt:PATH | SUBSTRATE:SCALE (e.g. effvla:sim) | module:callable")
     pp.add_argument("--obs-format", default=None,
-                    help="image orientation / size / proprio the policy expects (mjx_tasks/obs_format.py): "
+                    help="image orientation / size / proprio the policy expects (mjx_tasks/sim/obs_format.py): "
                          "effvla (default for our models), libero (rot180-224-eef8, default for module:callable), "
                          "libero-256, robosuite, or ORIENT-SIZE[-PROPRIO]")
     pp.add_argument("--replan", type=int, default=None, help="execute this many actions of each chunk, then re-plan")
@@ -105,8 +105,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
 
 def resolve_grid(a: argparse.Namespace, gpu: bool) -> dict:
     """The grid from the flags, validated (ValueError with a clear message on bad input)."""
-    from mjx_tasks import grid
-    from mjx_tasks.suites import EVAL_SUITES, get_suite, parse_tasks
+    from mjx_tasks.eval import grid
+    from mjx_tasks.assets.suites import EVAL_SUITES, get_suite, parse_tasks
     from perturbations import cells as pcells
 
     explicit = any(x is not None for x in (a.suites, a.suite, a.axes, a.tasks, a.episodes, a.episodes_per_cell))
@@ -181,22 +181,23 @@ def resolve_grid(a: argparse.Namespace, gpu: bool) -> dict:
 
 def policy_factory(name: str, obs_format: str | None, replan: int | None, seed: int):
     """(factory LiberoEnv -> PolicySpec, the obs format used or None, label). Models are loaded once."""
-    from mjx_tasks import obs_format as fmt_lib, rollout
+    from mjx_tasks.sim.policy import random_policy, zero_policy
+    from mjx_tasks.sim import obs_format as fmt_lib
 
     if name in BASIC_POLICIES:
         if obs_format is not None:
             raise ValueError(f"--obs-format applies to image policies, not {name!r}")
-        chunk = 1 if name == "expert" else {"zero": rollout.zero_policy, "random": rollout.random_policy}[name]().chunk
+        chunk = 1 if name == "expert" else {"zero": zero_policy, "random": random_policy}[name]().chunk
         if replan is not None and not 1 <= replan <= chunk:
             raise ValueError(f"--replan {replan}: the {name} policy's chunk is {chunk} action(s)")
 
         def basic(env):
             if name == "expert":
-                from mjx_tasks import expert
+                from mjx_tasks.expert import expert
 
                 spec = expert.expert_policy(env)
             else:
-                spec = {"zero": rollout.zero_policy, "random": rollout.random_policy}[name]()
+                spec = {"zero": zero_policy, "random": random_policy}[name]()
             return spec if replan is None else _with_replan(spec, replan)
         return basic, None
     kind, sep, rest = name.partition(":")
@@ -206,18 +207,18 @@ def policy_factory(name: str, obs_format: str | None, replan: int | None, seed: 
     from effvla_jax.policy import SUBSTRATES
 
     if kind == "ckpt" or kind in SUBSTRATES:
-        from effvla_jax import sim_policy
+        from mjx_tasks.eval import effvla_policy
 
         if kind == "ckpt":
             from effvla_jax import checkpoint
 
             params, cfg, _ = checkpoint.load(resolve_checkpoint(rest))
         else:
-            params, cfg = sim_policy.random_init(kind, rest, seed)
+            params, cfg = effvla_policy.random_init(kind, rest, seed)
         fmt = fmt_lib.parse(obs_format or "effvla", size=None if obs_format else cfg.vision.image_size)
-        spec = sim_policy.sim_policy(params, cfg, fmt, name=name, replan=replan)
+        spec = effvla_policy.sim_policy(params, cfg, fmt, name=name, replan=replan)
         return (lambda env: spec), fmt
-    from mjx_tasks import external_policy
+    from mjx_tasks.eval import external_policy
 
     fmt = fmt_lib.parse(obs_format or "libero")
     obj = external_policy.load(name)
@@ -228,7 +229,7 @@ def policy_factory(name: str, obs_format: str | None, replan: int | None, seed: 
 def default_run_name(g: dict, policy: str, seed: int) -> str:
     """runs/<name> of a grid: its kind, suites and (perturbed) axes and levels, the policy and seed, so
     that two different grids never meet in one directory and the same command finds its own again."""
-    from mjx_tasks import grid
+    from mjx_tasks.eval import grid
 
     kind = "smoke" if g["smoke"] else ("libero" if g["axes"] == [grid.NONE_AXIS] else "plus")
     suites = "_".join(s.removeprefix("libero_") for s in g["suites"])
@@ -286,7 +287,7 @@ def _label(text: str) -> str:
 def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
     """`runtimes`: cache of scene envs / compiled programs reused across calls in one process (tests)."""
     argv = sys.argv[1:] if argv is None else argv
-    from mjx_tasks.paths import enable_jax_cache
+    from mjx_tasks.assets.paths import enable_jax_cache
 
     enable_jax_cache()
     if argv and argv[0] == "latency":
@@ -294,7 +295,7 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
 
         return latency.main(argv[1:])
     if argv and argv[0] == "fidelity":
-        from mjx_tasks import fidelity
+        from mjx_tasks.fidelity import cli as fidelity
 
         return fidelity.main(argv[1:])
     a = parse_args(argv)
@@ -318,8 +319,8 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
             raise SystemExit(f"eval.py: bad {flag} {v}")
     if a.rerun is not None and not a.rerun.endswith(".rrd"):
         raise SystemExit(f"eval.py: --rerun wants a PATH.rrd, got {a.rerun!r}")
-    from mjx_tasks import engine, grid, tables
-    from mjx_tasks.paths import git_commit
+    from mjx_tasks.eval import engine, grid, tables
+    from mjx_tasks.assets.paths import git_commit
 
     name = a.name or default_run_name(g, a.policy, a.seed)
     store = grid.ResultStore(Path(a.runs_dir) / name)
@@ -332,7 +333,7 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
     store.open(config)
     rr = None
     if a.rerun:
-        from mjx_tasks import rerun_log
+        from mjx_tasks.eval import rerun_log
 
         rr = rerun_log.open_recording(Path(a.rerun))
     cfg = engine.EngineConfig(cells=g["cells"], seed=a.seed, max_steps=g["max_steps"], max_worlds=g["max_worlds"],

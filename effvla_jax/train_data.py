@@ -2,14 +2,14 @@
 
 The conventions here are the contract between training and evaluation (a checkpoint's meta records
 them, see `obs_meta`); the eval adapter must build observations with the same functions:
-- instruction -> `encode_instructions(cfg, texts)`, which is effvla_jax.sim_policy's (Qwen2.5 ChatML
+- instruction -> `encode_instructions(cfg, texts)`, which is effvla_jax.prompt's (Qwen2.5 ChatML
   with the default system turn, cut / right-padded to cfg.max_text_tokens, ids folded into toy vocabs).
 - actions: by default (`none`) the expert's env actions as they are (in [-1, 1]), so eval needs no
   post-processing; `q99` min-max normalises dims 0-5 between the corpus' 1st / 99th percentiles
   (OpenVLA-OFT's bounds_q99), and then eval must apply `ActionNorm.unnormalize` (checkpoint meta).
 - images: demo frames at their stored size; training augments (train_step.augment) and resizes to
   the model's size, evaluation only resizes (augment with enabled=False).
-- proprio: mjx_tasks.demos.proprio_vector (8-D), unnormalised.
+- proprio: mjx_tasks.expert.demos.proprio_vector (8-D), unnormalised.
 Batches are a pure function of (seed, step): epoch e visits frames in permutation(seed, e), so a
 resumed run sees exactly the data the uninterrupted one would have.
 """
@@ -22,14 +22,14 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from effvla_jax import policy
+from effvla_jax import fast_tokenizer, policy, prompt
 
 __all__ = ["ActionNorm", "encode_instructions", "batch_frames", "Batcher", "obs_meta", "fast_ids_host"]
 
 
 
 class Frames(Protocol):
-    """What the batcher needs of a demo set (mjx_tasks.demos.DemoSet)."""
+    """What the batcher needs of a demo set (mjx_tasks.assets.demo_format.DemoSet)."""
     def __len__(self) -> int: ...
     def get(self, frames: np.ndarray, chunk: int) -> dict[str, np.ndarray]: ...
     @property
@@ -40,10 +40,8 @@ class Frames(Protocol):
 
 def encode_instructions(cfg: policy.PolicyConfig, texts: list[str]) -> tuple[np.ndarray, np.ndarray]:
     """(tokens int32 [n, T], mask bool [n, T]) for cfg.max_text_tokens = T: exactly what the
-    evaluation adapter (effvla_jax.sim_policy.encode_instructions) feeds the policy."""
-    from effvla_jax import sim_policy
-
-    out = sim_policy.encode_instructions(cfg, list(texts))
+    evaluation adapter (mjx_tasks.eval.effvla_policy, through prompt.encode_instructions) feeds the policy."""
+    out = prompt.encode_instructions(cfg, list(texts))
     if not out["token_mask"].any(axis=1).all():
         raise ValueError("an instruction encodes to no tokens")
     return out["tokens"], out["token_mask"]
@@ -105,15 +103,13 @@ class ActionNorm:
 def obs_meta(cfg: policy.PolicyConfig, norm: ActionNorm, cameras: tuple[str, ...], demo_image_size: int) -> dict:
     """What an evaluator needs to feed this policy; stored in the checkpoint meta under 'obs'."""
     return {"cameras": list(cameras), "image_size": cfg.vision.image_size, "demo_image_size": demo_image_size,
-            "resize": "linear antialiased, no crop at eval", "proprio": "mjx_tasks.demos.proprio_vector",
-            "prompt": "effvla_jax.sim_policy.encode_instructions", "obs_format": "effvla",
+            "resize": "linear antialiased, no crop at eval", "proprio": "mjx_tasks.expert.demos.proprio_vector",
+            "prompt": "effvla_jax.prompt.encode_instructions", "obs_format": "effvla",
             "action_norm": norm.to_meta(), "chunk": cfg.chunk}
 
 
 def fast_ids_host(cfg: policy.PolicyConfig, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """FAST ids [B, M] + mask of normalised chunks (host BPE; long sequences truncated to M)."""
-    from effvla_jax import fast_tokenizer
-
     if cfg.fast_tokenizer is None:
         raise ValueError("FAST needs a fitted tokenizer on the config")
     M = cfg.fast.max_tokens

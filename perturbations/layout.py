@@ -16,7 +16,7 @@ Here, per world at reset, from the task's own init state and scene:
   rejected draws the group stays (`layout.shifted` says which moved). Objects in or on fixtures stay: the
   env places fixtures per task (body_pos) and they do not move here (the reference moves fixture regions
   too).
-- COUNT[level] distractors (a scene built with `SceneEdits(distractors=5)`, mjx_tasks/scene_distractors.py),
+- COUNT[level] distractors (a scene built with `SceneEdits(distractors=5)`, mjx_tasks/assets/scene_distractors.py),
   in a random order, go to random free cells of the placement area, clear of every object after the
   shift and of each other, upright with a random yaw (`layout.placed` says which).
 `mode`: "either" (default) makes each world one kind of reference task or the other, as every reference
@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_tasks import scene_distractors
+from mjx_tasks.assets import scene_distractors
 from perturbations.base import SceneInfo, check_level
 from perturbations.layout_geometry import FAR, MARGIN, rect_distance, tables
 

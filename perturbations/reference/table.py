@@ -1,7 +1,7 @@
 """The imported LIBERO-Plus task table: one row per reference task, and the API to read it.
 
 File (JSON, written by `python -m perturbations.reference import PATH`, default
-`mjx_tasks.paths.cache_root() / "libero_plus" / "tasks.json"`):
+`mjx_tasks.assets.paths.cache_root() / "libero_plus" / "tasks.json"`):
   format      FORMAT
   source      {"path", "commit"} of the checkout it was read from
   robots      {"mounted" | "ground": {"K": [7 arm joint angles, rad]}}: MountedPanda{K} / OnTheGroundPanda{K}
@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
+from mjx_tasks.assets import paths
 from perturbations.reference import names
 
 FORMAT = "effvla/libero-plus-tasks/1"
@@ -40,8 +41,6 @@ class TableMissing(FileNotFoundError):
 
 
 def default_path() -> Path:
-    from mjx_tasks import paths
-
     return paths.cache_root() / "libero_plus" / "tasks.json"
 
 

@@ -1,0 +1,96 @@
+"""Pack the scene cache of some suites into one compressed file that can travel to a machine without the
+LIBERO asset packages (e.g. the GPU machine, whose calls carry at most 64 MiB), and unpack it there.
+
+    python -m mjx_tasks.assets.carry pack --suites libero_spatial --out .carry/libero_spatial.tar.xz
+    python -m mjx_tasks.assets.carry unpack .carry/libero_spatial.tar.xz
+    python -m mjx_tasks.eval.carry pack --suites libero_spatial --axes all --out .carry/libero_spatial-plus.tar.xz
+
+A pack holds, per task, its JSON and init states, and per scene its robot.json and compact bundle (MJB
+with the default edits): everything `LiberoEnv` reads. The raw scene XML stays behind.
+"""
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import lzma
+import tarfile
+from pathlib import Path
+from typing import Callable
+
+from mjx_tasks.assets import paths, scene
+from mjx_tasks.assets.export import export_task
+from mjx_tasks.assets.suites import get_suite, parse_tasks
+
+
+def pack(suites: list[str], out: Path, edits: scene.SceneEdits = scene.DEFAULT_EDITS) -> dict[str, int]:
+    root = paths.cache_root()
+    files: list[Path] = []
+    scenes: set[str] = set()
+    for entry in suites:
+        s, _, sel = entry.partition(":")  # "libero_object:0-2" packs only those tasks (and their scenes)
+        for t in parse_tasks(sel or None, get_suite(s)):
+            spec_path = export_task(s, t)
+            files += [spec_path, spec_path.with_name(f"{t:02d}_init.npy")]
+            scenes.add(json.loads(spec_path.read_text())["scene"])
+    sizes = {}
+    for sid in sorted(scenes):
+        scene.load_model(sid, edits)  # builds the bundle if missing
+        bundle = scene.bundle_path(sid, edits)
+        files += [paths.scene_dir() / sid / "robot.json", bundle]
+        sizes[sid] = bundle.stat().st_size
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(out.suffix + ".tmp")
+    with lzma.open(tmp, "wb", preset=6) as xz, tarfile.open(fileobj=xz, mode="w") as tar:
+        for f in files:
+            tar.add(f, arcname=str(f.relative_to(root)))
+    tmp.replace(out)
+    return sizes
+
+
+def unpack(archive: Path) -> Path:
+    root = paths.cache_root()
+    root.mkdir(parents=True, exist_ok=True)
+    with lzma.open(archive, "rb") as xz:
+        data = io.BytesIO(xz.read())
+    with tarfile.open(fileobj=data, mode="r") as tar:
+        for member in tar.getmembers():
+            target = (root / member.name).resolve()
+            if not str(target).startswith(str(root.resolve())) or not member.isfile():
+                raise ValueError(f"refusing to unpack {member.name!r} outside the cache")
+        tar.extractall(root, filter="data")
+    return root
+
+
+def main(argv: list[str] | None = None, axes_edits: Callable[[str], dict] | None = None) -> None:
+    """The CLI. `axes_edits` maps an --axes value to the SceneEdits fields those LIBERO-Plus axes need; the
+    assets import no perturbation code, so it is passed in (perturbations.cells, by mjx_tasks.eval.carry)."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    pk = sub.add_parser("pack")
+    pk.add_argument("--suites", default="libero_spatial", help="e.g. 'libero_spatial,libero_goal' or, for a "
+                    "subset of tasks, 'libero_object:0-2'")
+    pk.add_argument("--out", required=True, type=Path)
+    pk.add_argument("--axes", default=None,
+                    help="pack the bundles built with the scene edits these LIBERO-Plus axes need (e.g. 'all'; "
+                         "perturbations.cells.env_requirements; run it as python -m mjx_tasks.eval.carry) "
+                         "instead of the default ones")
+    up = sub.add_parser("unpack")
+    up.add_argument("archive", type=Path)
+    a = p.parse_args(argv)
+    if a.cmd == "pack":
+        edits = scene.DEFAULT_EDITS
+        if a.axes:
+            if axes_edits is None:
+                p.error("--axes needs the perturbation axes: run python -m mjx_tasks.eval.carry pack ... --axes ...")
+            edits = scene.SceneEdits(**axes_edits(a.axes))
+        sizes = pack(a.suites.split(","), a.out, edits)
+        for sid, n in sizes.items():
+            print(f"{sid}: bundle {n / 2**20:.1f} MiB")
+        print(f"{a.out}: {a.out.stat().st_size / 2**20:.1f} MiB compressed")
+    else:
+        print(f"unpacked into {unpack(a.archive)}")
+
+
+if __name__ == "__main__":
+    main()
