@@ -12,9 +12,13 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 def cache_root() -> Path:
-    """`$EFFVLA_CACHE`, else `<repo>/.cache/effvla` (inside the checkout so it can travel with it)."""
+    """`$EFFVLA_CACHE`, else `$XDG_CACHE_HOME/effvla` (default `~/.cache/effvla`): outside the checkout, so a
+    fresh clone on the same machine finds the exported scenes and compiled programs (scene packs, not the
+    cache folder, carry it to another machine: `python -m mjx_tasks.assets.carry`)."""
     env = os.environ.get("EFFVLA_CACHE")
-    return Path(env) if env else REPO_ROOT / ".cache" / "effvla"
+    if env:
+        return Path(env)
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "effvla"
 
 
 def libero_root() -> Path:
