@@ -55,6 +55,13 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     g.add_argument("--grid", default="libero-plus", choices=["libero-plus", "libero"],
                    help="default cell set: libero-plus (7 axes x levels 1-5, 70 episodes per cell) or libero "
                         "(unperturbed, 50 init states per task)")
+    g.add_argument("--protocol", default="bands", choices=["bands", "libero-plus"],
+                   help="bands: our grid (levels = perturbation size, --episodes-per-cell per cell); libero-plus: "
+                        "the reference's task list (python -m perturbations.reference import PATH first), each "
+                        "task once from init state 0, Total weighted by task count")
+    g.add_argument("--instructions", default="reference", choices=["reference", "clean"],
+                   help="--protocol libero-plus: the reference's instructions (name suffixes, rewrites) or LIBERO's")
+    g.add_argument("--table", default=None, help="--protocol libero-plus: the imported task table (default: the cache's)")
     g.add_argument("--suites", default=None, help="comma list or 'all' (default: the 4 LIBERO eval suites)")
     g.add_argument("--suite", default=None, help="one suite (same as --suites SUITE)")
     g.add_argument("--axes", default=None,
@@ -303,6 +310,8 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
         import mjx_tasks
 
         mjx_tasks.set_warp_logging(True)
+    if a.protocol == "libero-plus":
+        return reference_protocol(a, argv, runtimes)
     t_start = time.perf_counter()
     gpu = _on_gpu()
     try:
@@ -319,8 +328,8 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
             raise SystemExit(f"eval.py: bad {flag} {v}")
     if a.rerun is not None and not a.rerun.endswith(".rrd"):
         raise SystemExit(f"eval.py: --rerun wants a PATH.rrd, got {a.rerun!r}")
-    from mjx_tasks.eval import engine, grid, tables
     from mjx_tasks.assets.paths import git_commit
+    from mjx_tasks.eval import bench_records, engine, grid, tables
 
     name = a.name or default_run_name(g, a.policy, a.seed)
     store = grid.ResultStore(Path(a.runs_dir) / name)
@@ -377,9 +386,77 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
     print(f"{pooled.successes}/{pooled.episodes} = {100 * pooled.rate:.1f} ± {100 * pooled.se:.1f} %  "
           f"({run_line(stats, len(records))}); results in {store.root}")
     if a.record:
-        append_records(Path(a.record), records, summary, g["max_steps"])
+        bench_records.append_records(Path(a.record), records, summary, g["max_steps"])
     if a.bench_record:
-        append_bench(Path(a.bench_record), summary, g)
+        bench_records.append_bench(Path(a.bench_record), summary, g)
+    return summary
+
+
+def reference_protocol(a: argparse.Namespace, argv: list[str], runtimes: dict | None) -> dict:
+    """`--protocol libero-plus`: every task of the imported reference table once (mjx_tasks/eval/reference_run)."""
+    from mjx_tasks.assets.paths import git_commit
+    from mjx_tasks.assets.suites import EVAL_SUITES
+    from mjx_tasks.eval import bench_records, engine, grid, reference_run
+    from perturbations.reference import load_table, scoring
+
+    t_start = time.perf_counter()
+    gpu = _on_gpu()
+    try:
+        if a.episodes is not None or a.episodes_per_cell is not None or a.tasks is not None or a.levels != "1-5":
+            raise ValueError("--protocol libero-plus runs each reference task once: --episodes, --episodes-per-cell, "
+                             "--tasks and --levels belong to --protocol bands")
+        table = load_table(a.table)
+        suites = grid.parse_suites(a.suites or a.suite or ",".join(EVAL_SUITES))
+        axes = [x.strip() for x in a.axes.split(",") if x.strip()] if a.axes and a.axes != "all" else None
+        factory, fmt = policy_factory(a.policy, a.obs_format, a.replan, a.seed)
+        max_worlds = a.max_worlds or a.worlds or (4096 if gpu else 2)
+        if max_worlds < 1:
+            raise ValueError(f"--max-worlds must be >= 1, got {max_worlds}")
+        plan, _ = reference_run.chunks(table, suites, axes, max_worlds)
+    except (ValueError, KeyError, FileNotFoundError) as e:
+        raise SystemExit(f"eval.py: {e}") from None
+    render = a.render_size or (fmt.size if fmt else 128)
+    name = a.name or _label(f"ref-{'_'.join(s.removeprefix('libero_') for s in suites)}"
+                            f"{'-' + '_'.join(axes) if axes else ''}-{a.instructions}-{a.policy}-s{a.seed}")
+    store = grid.ResultStore(Path(a.runs_dir) / name)
+    result_config = {"protocol": "libero-plus", "table": str(table.path), "table_source": table.source,
+                     "suites": suites, "axes": axes, "policy": a.policy, "seed": a.seed, "max_steps": a.max_steps,
+                     "instructions": a.instructions, "replan": a.replan, "render_size": render,
+                     "obs_format": fmt.name if fmt else None, "max_worlds": max_worlds, "devices": a.devices}
+    config = {"result_config": result_config, "command": "python eval.py " + " ".join(argv),
+              "git_commit": git_commit(), "device": _device_name(), "date": datetime.date.today().isoformat()}
+    store.open(config)
+    cfg = engine.EngineConfig(cells=[], seed=a.seed, max_steps=a.max_steps, max_worlds=max_worlds, devices=a.devices,
+                              render_size=render, show_progress=not a.quiet, time_budget=a.time_budget)
+    extra = {"policy": a.policy, "seed": a.seed, "config_hash": grid.config_hash(result_config),
+             **{k: config[k] for k in ("device", "git_commit", "date")}}
+    try:
+        out = reference_run.run(table, suites, axes, cfg, factory, store, extra, a.instructions, runtimes)
+    except KeyboardInterrupt:
+        raise SystemExit(f"\neval.py: interrupted; {len(store.finished())} batch(es) saved in {store.root}; run the "
+                         "same command to resume") from None
+    stats = out["stats"]
+    if not out["tasks"]:
+        raise SystemExit(f"eval.py: no reference task finished ({run_line(stats, 0)})")
+    scores = scoring.weighted_total(out["tasks"])
+    text = reference_run.markdown(scores, reference_run.sources_by_axis(out["records"]))
+    (store.root / "tables.md").write_text(text + "\n")
+    print(text)
+    total = scores.total
+    summary = {"run_dir": str(store.root), "protocol": "libero-plus", "policy": a.policy, "seed": a.seed,
+               "tasks": total.tasks, "tasks_planned": sum(len(c.tasks) for c in plan), "successes": total.successes,
+               "success_rate": total.rate, "by_suite": {k: v.rate for k, v in scores.by_suite.items()},
+               "by_axis": {k: v.rate for k, v in scores.by_axis.items()}, **stats,
+               "env_steps_per_s": stats["env_steps"] / stats["rollout_s"] if stats["rollout_s"] else None,
+               "total_wall_s": time.perf_counter() - t_start,
+               **{k: config[k] for k in ("command", "git_commit", "device", "date")}}
+    _write_json(store.root / "summary.json", summary)
+    if a.out:
+        _write_json(Path(a.out), summary)
+    print(f"{total.successes}/{total.tasks} reference tasks = {100 * total.rate:.1f} %  "
+          f"({run_line(stats, len(out['records']))}); results in {store.root}")
+    if a.bench_record:
+        bench_records.append_reference(Path(a.bench_record), summary)
     return summary
 
 
@@ -409,36 +486,6 @@ def _gpu_mem_gb() -> float | None:
     peaks = [(d.memory_stats() or {}).get("peak_bytes_in_use") for d in jax.local_devices()]
     peaks = [p for p in peaks if p is not None]
     return max(peaks) / 1e9 if peaks else None
-
-
-def append_records(path: Path, records: list[dict], summary: dict, max_steps: int | None) -> None:
-    """Benchmark records (bench/results/<name>.jsonl): one per task of each unperturbed cell, appended."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("a") as f:
-        for r in records:
-            if r["axis"] != "none":
-                continue
-            instr = {e["task"]: e["instruction"] for e in r["episode_results"]}
-            for t, (n, s) in r["per_task"].items():
-                rec = {"suite": r["suite"], "task": int(t), "episodes": n, "success_rate": s / max(1, n),
-                       "instruction": instr.get(int(t), ""), "suite_success_rate": r["success_rate"],
-                       "suite_wall_s": r["wall_s"], "policy": summary["policy"], "seed": summary["seed"],
-                       "max_steps": max_steps, **{k: summary[k] for k in ("device", "git_commit", "date", "command")}}
-                f.write(json.dumps(rec) + "\n")
-
-
-def append_bench(path: Path, summary: dict, g: dict) -> None:
-    """One record per eval run (bench/results/eval_grid.jsonl)."""
-    keys = ("policy", "episodes", "success_rate", "cells", "env_steps", "env_steps_per_s", "gpu_mem_gb",
-            "compile_s", "rollout_s", "sim_steps", "cells_skipped", "stopped_early", "grid_cells", "grid_rollout_s",
-            "grid_compile_s", "grid_env_steps", "device",
-            "git_commit", "date", "command")
-    rec = {**{k: summary[k] for k in keys}, "wall_s": summary["total_wall_s"], "suites": g["suites"],
-           "axes": g["axes"], "levels": g["levels"], "episodes_per_cell": g["episodes_per_cell"],
-           "max_worlds": g["max_worlds"]}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("a") as f:
-        f.write(json.dumps(rec) + "\n")
 
 
 if __name__ == "__main__":

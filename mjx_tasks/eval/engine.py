@@ -63,7 +63,7 @@ def _scene_of(suite: str, task: int) -> str:
     return load_task(suite, task)["scene"]
 
 
-def _merge(acc: dict, tree: dict, mask: np.ndarray) -> dict:
+def merge_worlds(acc: dict, tree: dict, mask: np.ndarray) -> dict:
     """World-wise merge: where `mask`, take `tree`'s leaves; keys only one side has are kept whole (the
     other side's worlds hold that side's identity there)."""
     out = dict(acc)
@@ -71,7 +71,7 @@ def _merge(acc: dict, tree: dict, mask: np.ndarray) -> dict:
         if k not in out:
             out[k] = v
         elif isinstance(v, dict):
-            out[k] = _merge(out[k], v, mask)
+            out[k] = merge_worlds(out[k], v, mask)
         else:
             m = jnp.asarray(mask).reshape((-1,) + (1,) * (jnp.ndim(v) - 1))
             out[k] = jnp.where(m, v, out[k])
@@ -97,7 +97,7 @@ def batch_perturbation(batch: grid_lib.Batch, cells: list[grid_lib.Cell], axes: 
             part = pcells.cell(axis, cell_key(seed, c), c.level, info, pos[sel], eps[sel], mode=modes.get(axis))
             tree = jax.tree.map(lambda full, p: jnp.asarray(full).at[sel].set(p), tree, part)
         mask = np.asarray([cells[int(c)].axis == axis for c in cell_of])
-        merged = _merge(merged, tree, mask) if merged else tree
+        merged = merge_worlds(merged, tree, mask) if merged else tree
     instructions = pcells.instructions(merged, info, pos) if merged else [info.instructions[int(p)] for p in pos]
     return merged, instructions
 
@@ -134,7 +134,7 @@ def build_scene(cfg: EngineConfig, suite: str, scene_tasks: tuple[int, ...], wor
     return SceneRuntime(env, benv, base.scene_info(env), policy)
 
 
-def _device_list(cfg: EngineConfig, policy: PolicySpec) -> list:
+def device_list(cfg: EngineConfig, policy: PolicySpec) -> list:
     devs = jax.local_devices()
     if cfg.devices is not None:
         if not 1 <= cfg.devices <= len(devs):
@@ -175,10 +175,10 @@ def _prepare(cfg: EngineConfig, b: grid_lib.Batch, ctx: dict) -> _Prepared:
                 del runtimes[k]
         d = len(jax.local_devices()[:n_dev])
         rt = build_scene(cfg, b.suite, b.scene_tasks, -(-b.num_worlds // d), ctx["axes"], ctx["policy_factory"])
-        if len(_device_list(cfg, rt.policy)) != d:   # a host-callback policy runs on one device
+        if len(device_list(cfg, rt.policy)) != d:   # a host-callback policy runs on one device
             rt = build_scene(cfg, b.suite, b.scene_tasks, b.num_worlds, ctx["axes"], ctx["policy_factory"])
         runtimes[key] = rt
-    devs = _device_list(cfg, rt.policy)
+    devs = device_list(cfg, rt.policy)
     n_local = rt.env.num_worlds
     n = n_local * len(devs)
     if n < b.num_worlds:
