@@ -13,7 +13,8 @@ ImageNet-C style corruptions at one of 10 severities. The severity tables below 
   5 glass blur    Gaussian blur, local pixel shuffles of up to +-max_delta px, Gaussian blur again.
 Differences from the reference, on purpose: the random draws (blur angle, fog fractal, glass shuffle) come
 from the episode's key, so a world's corruption is the same in every frame and the same for the same key
-(the reference draws anew every frame); the glass shuffle moves every pixel by its own random offset at
+(the reference draws anew every frame: a world with `redraw` 1, as the reference protocol sets, folds the
+frame's step count into its seed, so each frame gets its own draw, still reproducible); the glass shuffle moves every pixel by its own random offset at
 once (the reference swaps pixel pairs one after another); results are rounded, not truncated, to uint8.
 Strength is defined at the reference's 256 px agentview render, whatever the render size: the tables are
 its pixels at 256 px, so an image of another size is resampled to 256 px wide (bilinear), corrupted
@@ -235,7 +236,7 @@ def _corrupt_float(x: jax.Array, kind: jax.Array, severity, seed) -> jax.Array:
 
 def apply(images: jax.Array, params: dict) -> jax.Array:
     """The BatchedEnv image transform: uint8 [N, H, W, 3] with per-world params {"kind", "severity", "seed"}
-    (each [N]) -> uint8 [N, H, W, 3]."""
+    (each [N]; optional "redraw" with the env's "frame": a new draw every frame) -> uint8 [N, H, W, 3]."""
     images = jnp.asarray(images)
     if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != jnp.uint8:
         raise ValueError(f"images must be uint8 [N, H, W, 3], got {images.dtype} {images.shape}")
@@ -243,9 +244,13 @@ def apply(images: jax.Array, params: dict) -> jax.Array:
     if missing:
         raise ValueError(f"noise params lack {sorted(missing)}")
     kind = jnp.asarray(params["kind"])
+    seed = jnp.asarray(params["seed"], jnp.uint32)
+    if "redraw" in params and "frame" in params:   # BatchedEnv adds the frame: the worlds' step counts
+        step = (jnp.asarray(params["frame"]) + 1).astype(jnp.uint32) * jnp.asarray(params["redraw"]).astype(jnp.uint32)
+        seed = seed + step * jnp.uint32(0x9E3779B9)   # a distinct stream per frame; redraw 0 keeps the seed
     # A clean cell (every kind 0) skips the corruptions: under vmap all five are computed for every world.
     return jax.lax.cond(jnp.any(kind != 0),
-                        lambda x: jax.vmap(corrupt)(x, kind, params["severity"], params["seed"]),
+                        lambda x: jax.vmap(corrupt)(x, kind, params["severity"], seed),
                         lambda x: x, images)
 
 
@@ -253,7 +258,7 @@ def apply(images: jax.Array, params: dict) -> jax.Array:
 
 def identity(scene: SceneInfo | None = None) -> dict:
     return {"image": {"kind": jnp.zeros((), jnp.int32), "severity": jnp.zeros((), jnp.int32),
-                      "seed": jnp.zeros((), jnp.uint32)}}
+                      "seed": jnp.zeros((), jnp.uint32), "redraw": jnp.zeros((), jnp.int32)}}
 
 
 def sample(key: jax.Array, level: int, scene: SceneInfo | None = None) -> dict:
@@ -263,4 +268,5 @@ def sample(key: jax.Array, level: int, scene: SceneInfo | None = None) -> dict:
     kk, ks, kr = jax.random.split(key, 3)
     kind = jax.random.randint(kk, (), 1, len(CORRUPTIONS), dtype=jnp.int32)
     severity = 2 * level - 1 + jax.random.bernoulli(ks).astype(jnp.int32)
-    return {"image": {"kind": kind, "severity": severity, "seed": jax.random.bits(kr, (), jnp.uint32)}}
+    return {"image": {"kind": kind, "severity": severity, "seed": jax.random.bits(kr, (), jnp.uint32),
+                      "redraw": jnp.zeros((), jnp.int32)}}

@@ -94,7 +94,8 @@ class BatchedEnv:
         for i, name in enumerate(self.render_config.cameras):
             obs[name] = images[:, i]
         if self.image_transform is not None and "image" in state.perturbation and "agentview" in obs:
-            obs["agentview"] = self.image_transform(obs["agentview"], state.perturbation["image"])
+            # The frame (each world's step count) lets a transform draw anew per frame (noise's "redraw").
+            obs["agentview"] = self.image_transform(obs["agentview"], {**state.perturbation["image"], "frame": state.t})
         return dataclasses.replace(state, data=data, obs=obs)
 
 

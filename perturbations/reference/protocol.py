@@ -18,8 +18,8 @@ policy gets, `provenance` what is the reference's and what is ours ({"source": "
   robot      init axis in mode "reference": the stored arm pose of init state 0, the controller (nullspace
              target, cached pose) at the variant's `init_qpos` (MountedPanda{K} / OnTheGroundPanda{K});
   noise      noise.CORRUPTIONS index of (N - 1) // 10 + 1 and severity (N - 1) % 10 + 1 (env_wrapper.py
-             ControlEnv.step), at 256 px (noise.py); its random draws are fixed per episode (seeded by the
-             task), where the reference draws again every frame: a remaining difference;
+             ControlEnv.step), at 256 px (noise.py), drawn again every frame as the reference does
+             (`redraw`: the draws are seeded by the task and the frame's step count);
   language   no env change; the rewrite is `instruction` (our language axis indexes language.json, which
              does not hold the reference's text, so the text travels beside the pytree, not in it);
   light, background  ours (the reference's scene files and textures are in its asset pack): our axis at
@@ -232,7 +232,7 @@ def _noise(task: Task, seed: int) -> dict:
     kind = noise.CORRUPTIONS.index(names.noise_kind(task.noise))
     seed32 = jax.random.bits(task_key(task, seed), (), jnp.uint32)
     return {"image": {"kind": jnp.int32(kind), "severity": jnp.int32(names.noise_severity(task.noise)),
-                      "seed": seed32}}
+                      "seed": seed32, "redraw": jnp.int32(1)}}      # drawn again every frame, as the reference
 
 
 def _objects(scene: SceneInfo) -> dict[str, int]:
@@ -380,8 +380,8 @@ def world_perturbation(task: Task, scene: SceneInfo, table: ReferenceTable | Non
         pert = _robot(task, scene)
     elif task.axis == "noise":
         pert = _noise(task, seed)
-        prov["notes"] = ["ours: the corruption's random draws are fixed for the episode (the reference draws "
-                         "them again every frame)"]
+        prov["notes"] = ["the corruption's random draws are ours, one per frame as the reference's (seeded by "
+                         "the task and the frame)"]
     elif task.axis == "language":
         pert = {}
     elif task.axis in ("light", "background"):

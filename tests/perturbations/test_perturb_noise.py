@@ -148,6 +148,21 @@ def test_the_tables_apply_unscaled_at_256_px():
     assert noise.reference_shape(256, 256) == (256, 256) and np.abs(out.astype(int) - ref).max() <= 1
 
 
+def test_redraw_gives_each_frame_its_own_draw():
+    """`redraw` 1 (the reference protocol) folds the frame into the seed: another frame, another blur angle /
+    fog / shuffle; redraw 0 and no frame keep one draw per episode, bit for bit as before."""
+    img = jnp.asarray(_synthetic(5, size=64))[None].repeat(2, 0)
+    base = {"kind": jnp.full(2, KIND["motion_blur"]), "severity": jnp.full(2, 6), "seed": jnp.full(2, 9, jnp.uint32)}
+    plain = np.asarray(_apply(img, base))
+    at = lambda redraw, frame: np.asarray(_apply(img, {**base, "redraw": jnp.full(2, redraw),  # noqa: E731
+                                                       "frame": jnp.full(2, frame)}))
+    np.testing.assert_array_equal(at(0, 3), plain)
+    np.testing.assert_array_equal(at(0, 7), plain)
+    f3, f7 = at(1, 3), at(1, 7)
+    np.testing.assert_array_equal(f3, at(1, 3))                            # reproducible
+    assert np.abs(f3.astype(int) - f7).mean() > 0.5 and np.abs(f3.astype(int) - plain).mean() > 0.5
+
+
 def test_level_zero_is_bit_exact_and_seeds_are_deterministic(every_severity):
     np.testing.assert_array_equal(every_severity.again(), every_severity.all_out)
     np.testing.assert_array_equal(every_severity.identity, every_severity.img)

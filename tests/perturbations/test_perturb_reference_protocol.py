@@ -183,7 +183,9 @@ def test_noise_kind_and_severity(scene):
         img = w.perturbation["image"]
         assert (noise.CORRUPTIONS[int(img["kind"])], int(img["severity"])) == control_env_noise(n)
         assert img["seed"].dtype == np.uint32
-        assert w.provenance["source"] == "reference" and "every frame" in w.provenance["notes"][0]
+        assert int(img["redraw"]) == 1                      # a new draw every frame, as ControlEnv.step
+        assert w.provenance["source"] == "reference" and "one per frame" in w.provenance["notes"][0]
+        assert jax.tree.structure(w.perturbation) == jax.tree.structure(noise.identity())
     a, b = _world(_named("_noise_23"), scene), _world(_named("_noise_23"), scene, seed=1)
     assert int(a.perturbation["image"]["seed"]) == int(_world(_named("_noise_23"), scene).perturbation["image"]["seed"])
     assert int(a.perturbation["image"]["seed"]) != int(b.perturbation["image"]["seed"])
