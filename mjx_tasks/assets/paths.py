@@ -39,7 +39,7 @@ def bundle_dir() -> Path:
 
 def enable_jax_cache() -> Path | None:
     """Turn on JAX's persistent compilation cache under `cache_root()/jax` (or `$EFFVLA_JAX_CACHE`; "off"
-    disables it) and return the directory. A scene's rollout program takes 25-40 s to compile; cached, a
+    disables it) and return the directory. A scene's rollout program takes long to compile; cached, a
     second run of the same grid, or another process on the same machine, skips most of that. Programs
     under 1 s of compile time are not stored."""
     import jax

@@ -59,10 +59,9 @@ class EnvConfig:
     #   14k filtered geom pairs of a LIBERO scene per world; SAP_TILE / SAP_SEGMENTED sweep and prune and
     #   find the same contacts.
     # solver: NEWTON (the scene's and LIBERO's) or CG. CG minimises the same convex problem to the same
-    #   tolerance with cheaper iterations: one mujoco_warp substep at 4096 worlds took 4.99 ms vs 6.14 ms
-    #   with Newton on an H100 (bench/results/warp_trace.jsonl). Not the default: replaying the 22 GPU-recorded
-    #   expert episodes on CPU MuJoCo with CG instead of Newton changed 5 outcomes and moved objects by a
-    #   median 9.4 mm at the end (MJX-warp vs CPU MuJoCo, both Newton: 0.97 mm); `fidelity replay`'s cpu_cg-cpu.
+    #   tolerance with cheaper iterations, so a substep is faster (bench/results/warp_trace.jsonl); not the
+    #   default because replays with CG change episode outcomes where Newton agrees with CPU MuJoCo
+    #   (`fidelity replay`'s cpu_cg-cpu, bench/results/fidelity_cg_replay.jsonl; docs/fidelity.md).
     graph_mode: str | None = None
     solver_iterations: int | None = None
     broadphase: str | None = None
