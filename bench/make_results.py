@@ -8,14 +8,35 @@ Every table row names its record as `file:line` (a link into bench/results/), an
 and commit the record holds. Each record file gets one table; the columns shown per file are listed in
 TABLES (the first columns that identify a row, then the measured ones). A file without an entry gets a
 table of the fields every one of its records has.
+
+Two comparison sections come first, joined from the records and the paper's numbers (bench/paper.py):
+- Latency vs the paper: one row per (substrate, scale) of the paper's table or of latency.jsonl; the
+  paper's ms, then per device our fastest record of the paper's protocol (full model, i.e. not the
+  `prefix` records; bf16; batch 1), with the impl/layout (and tag) that gave it. "-": not measured.
+- Substrates at `sim` scale: one row per (substrate, scale) of policy_success.jsonl. A suite cell pools
+  the row's records of that suite (e.g. seeds), episode-weighted, with the binomial SE sqrt(p(1-p)/n).
+  LIBERO-Plus convention: a record whose `suite` is "plus:<suite>" is the LIBERO-Plus grid of <suite>
+  (`train.py record-success --suite plus:libero_spatial ...`); a record with an `axis` field is one cell
+  of that grid (counted as "plus:<suite>"; a row may not hold both kinds for one suite). "LIBERO-Plus
+  pooled" is episode-weighted over all of a row's plus:* records, as the paper pools. suite "libero-plus"
+  (the reference protocol's task list, already pooled) is a column of its own. Latency: the fastest
+  paper-protocol record at the same (substrate, scale), on the success records' device where there is one.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
+
+_ROOT = str(Path(__file__).resolve().parents[1])
+if _ROOT not in sys.path:                  # bench.paper, whether run as a script or loaded by path (tests)
+    sys.path.insert(0, _ROOT)
+
+from bench import paper  # noqa: E402
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 OUT_PATH = Path(__file__).resolve().parent / "RESULTS.md"
@@ -124,18 +145,218 @@ def render_table(name: str, rows: list[tuple[int, dict]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+Rows = list[tuple[int, dict]]
+Key = tuple[str, str]                      # (substrate, scale)
+SUITE_ORDER = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
+
+
+def link(name: str, first: int, last: int | None = None) -> str:
+    """A link to a record line (or a run of lines) in bench/results/."""
+    if last is None or last == first:
+        return f"[{name}:{first}](results/{name}#L{first})"
+    return f"[{name}:{first}-{last}](results/{name}#L{first}-L{last})"
+
+
+def line_runs(numbers: list[int]) -> list[tuple[int, int]]:
+    """[1, 2, 3, 7] -> [(1, 3), (7, 7)]: a row built from many records links each run of lines once."""
+    runs: list[tuple[int, int]] = []
+    for n in sorted(set(numbers)):
+        if runs and n == runs[-1][1] + 1:
+            runs[-1] = (runs[-1][0], n)
+        else:
+            runs.append((n, n))
+    return runs
+
+
+def row_order(key: Key) -> tuple:
+    substrate, scale = key
+    rank = paper.SUBSTRATES.index(substrate) if substrate in paper.SUBSTRATES else len(paper.SUBSTRATES)
+    return rank, substrate, scale
+
+
+def markdown_table(header: list[str], rows: list[list[str]]) -> list[str]:
+    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header),
+            *("| " + " | ".join(r) + " |" for r in rows)]
+
+
+# ----------------------------------------------------------------------------- latency vs the paper
+
+def is_paper_protocol(record: dict) -> bool:
+    """The paper's latency protocol: the full model (not the V+L `prefix` records), bf16, batch 1."""
+    full = record.get("substrate") not in (None, "prefix") and "prefix_tokens" not in record
+    return (full and record.get("dtype") in ("bf16", "bfloat16") and record.get("batch", 1) == 1
+            and isinstance(record.get("mean_ms"), (int, float)))
+
+
+def layout_label(record: dict) -> str:
+    """impl/layout, e.g. 'jax/fused'; older records name the layout only by `fused`. A tag that says more
+    than the layout (e.g. XLA flags tried) is appended."""
+    layout = record.get("layout") or ("fused" if record.get("fused") else "unfused")
+    label = f"{record.get('impl', '?')}/{layout}"
+    tag = record.get("tag")
+    return f"{label}, tag {tag}" if tag and tag != layout else label
+
+
+def best_latency(rows: Rows) -> dict[Key, dict[str, tuple[int, dict]]]:
+    """(substrate, scale) -> device -> the fastest paper-protocol record (line, record)."""
+    best: dict[Key, dict[str, tuple[int, dict]]] = {}
+    for number, r in rows:
+        if not is_paper_protocol(r):
+            continue
+        per_device = best.setdefault((str(r["substrate"]), str(r.get("scale", "-"))), {})
+        device = str(r.get("device", "-"))
+        if device not in per_device or r["mean_ms"] < per_device[device][1]["mean_ms"]:
+            per_device[device] = (number, r)
+    return best
+
+
+def latency_cell(name: str, entry: tuple[int, dict] | None, with_layout: bool = True) -> str:
+    if entry is None:
+        return "-"
+    number, r = entry
+    what = f" {layout_label(r)}" if with_layout else ""
+    return f"{r['mean_ms']:.2f}{what} ({link(name, number)})"
+
+
+def render_latency_vs_paper(rows: Rows, name: str = "latency.jsonl") -> str:
+    best = best_latency(rows)
+    devices = sorted({d for per_device in best.values() for d in per_device})
+    keys = list(paper.CELLS) + sorted((k for k in best if k not in paper.CELLS), key=row_order)
+    header = ["paper cell", "substrate", "scale", "paper LIBERO-Plus %", f"paper ms ({paper.HARDWARE})",
+              *(f"ours ms, {d}" for d in devices or ["-"])]
+    table = []
+    for key in keys:
+        cell = paper.CELLS.get(key)
+        ours = [latency_cell(name, best.get(key, {}).get(d)) for d in devices] or ["-"]
+        table.append([cell.label if cell else "-", key[0], key[1],
+                      f"{cell.plus_pct:.1f}" if cell else "-", paper.latency_text(cell) if cell else "-", *ours])
+    lines = ["## Latency vs the paper", "",
+             f"Per 8-step action chunk. Paper: {paper.HARDWARE} (`bench/paper.py`, from the project's PAPER.md). "
+             f"Ours: per device, the fastest record in [`{name}`](results/{name}) of the full model (not the "
+             "`prefix` records) at bf16, batch 1, with the impl/layout that gave it; `-`: not measured. "
+             "The GPUs differ: compare orderings and ratios, not milliseconds.", ""]
+    return "\n".join(lines + markdown_table(header, table)) + "\n"
+
+
+# ----------------------------------------------------------------------------- substrates at sim scale
+
+def binomial_se(p: float, n: int) -> float:
+    """Standard error of a success rate p over n independent episodes."""
+    return math.sqrt(p * (1.0 - p) / n) if n > 0 else float("nan")
+
+
+def pool(records: list[dict]) -> tuple[float, int]:
+    """Episode-weighted success rate and total episodes (the paper's pooled score, not a mean of cells)."""
+    n = sum(int(r["episodes"]) for r in records)
+    return (sum(float(r["success_rate"]) * int(r["episodes"]) for r in records) / n if n else 0.0), n
+
+
+def success_cell(records: list[dict]) -> str:
+    if not records:
+        return "-"
+    p, n = pool(records)
+    return f"{100 * p:.1f} ± {100 * binomial_se(p, n):.2f} ({n})"
+
+
+def suite_of(record: dict) -> str:
+    """The column a success record belongs to: a LIBERO-Plus cell record (with `axis`) joins its grid."""
+    suite = str(record.get("suite", "-"))
+    return f"plus:{suite}" if "axis" in record and not suite.startswith("plus:") else suite
+
+
+def suite_order(suite: str) -> tuple:
+    plus = suite.startswith("plus:")
+    base = suite[len("plus:"):] if plus else suite
+    return (plus or suite == "libero-plus", suite == "libero-plus",
+            SUITE_ORDER.index(base) if base in SUITE_ORDER else len(SUITE_ORDER), base)
+
+
+def group_success(rows: Rows, name: str) -> dict[Key, list[tuple[int, dict]]]:
+    """(substrate, scale) -> its usable records (a success rate over some episodes)."""
+    groups: dict[Key, list[tuple[int, dict]]] = {}
+    for number, r in rows:
+        if isinstance(r.get("success_rate"), (int, float)) and isinstance(r.get("episodes"), int) and r["episodes"]:
+            groups.setdefault((str(r.get("substrate")), str(r.get("scale"))), []).append((number, r))
+    for key, recs in groups.items():       # a grid given both as one summary and as cells would count twice
+        summaries = {r["suite"] for _, r in recs if "axis" not in r and str(r.get("suite", "")).startswith("plus:")}
+        cells = {suite_of(r) for _, r in recs if "axis" in r}
+        if summaries & cells:
+            raise SystemExit(f"{name}: {key[0]} {key[1]}: {sorted(summaries & cells)} given both as a grid record "
+                             "and as axis records (it would count twice)")
+    return groups
+
+
+def joined_latency(best: dict[Key, dict[str, tuple[int, dict]]], key: Key, devices: list[str]
+                   ) -> tuple[str, tuple[int, dict]] | None:
+    """The latency record beside a success row: on the success records' device if measured there,
+    else the fastest on any device (the cell then names that device)."""
+    per_device = best.get(key, {})
+    for d in devices:
+        if d in per_device:
+            return d, per_device[d]
+    if not per_device:
+        return None
+    d = min(per_device, key=lambda x: per_device[x][1]["mean_ms"])
+    return d, per_device[d]
+
+
+def render_substrates(rows: Rows | None, latency_rows: Rows, name: str = "policy_success.jsonl",
+                      latency_name: str = "latency.jsonl") -> str:
+    title = "## Substrates at `sim` scale"
+    if rows is None:
+        return (f"{title}\n\nNo `{name}` yet: `train.py record-success` writes it after `eval.py --policy ckpt:...` "
+                "([docs/training.md](../docs/training.md) has the route).\n")
+    groups = group_success(rows, name)
+    suites = sorted({suite_of(r) for recs in groups.values() for _, r in recs}, key=suite_order)
+    has_plus = any(s.startswith("plus:") for s in suites)
+    best = best_latency(latency_rows)
+    header = ["substrate", "scale", *(f"{s} %" for s in suites), *(["LIBERO-Plus pooled %"] if has_plus else []),
+              "latency ms", "train min", "paper LIBERO-Plus % (l/l/l)", "records"]
+    table = []
+    for key in sorted(groups, key=row_order):
+        recs = [r for _, r in groups[key]]
+        cells = [success_cell([r for r in recs if suite_of(r) == s]) for s in suites]
+        if has_plus:
+            cells.append(success_cell([r for r in recs if suite_of(r).startswith("plus:")]))
+        devices = [d for d, _ in Counter(str(r.get("device")) for r in recs).most_common()]
+        lat = joined_latency(best, key, devices)
+        lat_text = "-" if lat is None else latency_cell(latency_name, lat[1], with_layout=False) + (
+            "" if lat[0] in devices else f" on {lat[0]}")
+        minutes = sorted({format_value(r.get("train_minutes")) for r in recs})
+        anchor = paper.plus_at_anchor(key[0])
+        links = ", ".join(link(name, a, b) for a, b in line_runs([n for n, _ in groups[key]]))
+        table.append([key[0], key[1], *cells, lat_text, ", ".join(minutes),
+                      "-" if anchor is None else f"{anchor:.1f}", links])
+    lines = [title, "",
+             f"Ours from [`{name}`](results/{name}) at the row's scale (`sim`: effvla_jax/scales.py); the paper's "
+             f"column is its V = L = A = l model ({paper.HARDWARE}, bench/paper.py): compare orderings, not levels. "
+             "Cells: success % ± binomial SE sqrt(p(1-p)/n) in points (episodes), episode-weighted over the row's "
+             "records of that suite. `plus:<suite>`: the LIBERO-Plus grid of that suite; pooled: over all of them. "
+             f"Latency: fastest bf16 batch-1 full-model record in [`{latency_name}`](results/{latency_name}) at the "
+             "same (substrate, scale), on the success records' device unless named.", ""]
+    if not table:
+        lines.append(f"No usable records in `{name}` (none with a success rate over some episodes).")
+        return "\n".join(lines) + "\n"
+    return "\n".join(lines + markdown_table(header, table)) + "\n"
+
+
+# ----------------------------------------------------------------------------- the whole file
+
 def render(results_dir: Path = RESULTS_DIR) -> str:
-    """The whole RESULTS.md: the known record files first (in TABLES order), then any others by name."""
+    """The whole RESULTS.md: the two comparison sections, then the known record files (in TABLES
+    order), then any others by name."""
     files = sorted(results_dir.glob("*.jsonl"), key=lambda p: p.name)
     known = [results_dir / n for n in TABLES if (results_dir / n).exists()]
     order = known + [p for p in files if p.name not in TABLES]
+    records = {path.name: read_records(path) for path in order}
     parts = ["# Results", "",
              "Generated by `python bench/make_results.py` from `bench/results/*.jsonl`; do not edit by hand.",
-             "Every row links to its record, which holds the full command.", ""]
-    for path in order:
-        rows = read_records(path)
+             "Every row links to its record, which holds the full command.", "",
+             render_latency_vs_paper(records.get("latency.jsonl", [])),
+             render_substrates(records.get("policy_success.jsonl"), records.get("latency.jsonl", []))]
+    for name, rows in records.items():
         if rows:
-            parts.append(render_table(path.name, rows))
+            parts.append(render_table(name, rows))
     return "\n".join(parts)
 
 

@@ -56,7 +56,8 @@ def test_make_results_links_every_row_to_its_record(tmp_path: Path):
     (tmp_path / "policy_success.jsonl").write_text("\n".join(json.dumps(r) for r in records) + "\n\n")
     (tmp_path / "other.jsonl").write_text(json.dumps({"a": 1, "b": [1, 2], "device": "d"}) + "\n")
     text = make_results.render(tmp_path)
-    rows = [line for line in text.splitlines() if line.startswith("| effvla") or line.startswith("| oft")]
+    per_file = text[text.index("## Learned policies"):]         # after the comparison sections (own tests)
+    rows = [line for line in per_file.splitlines() if line.startswith("| effvla") or line.startswith("| oft")]
     assert rows[0] == ("| effvla | sim | libero_spatial | 500 | 0.5123 | 10 | GPU-X | 2026-12-24 | abc1234 | "
                        "[policy_success.jsonl:1](results/policy_success.jsonl#L1) |")
     assert rows[1].split(" | ")[4:6] == ["-", "-"]                 # missing fields show "-"

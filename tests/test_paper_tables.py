@@ -1,0 +1,179 @@
+"""The two comparison sections of bench/RESULTS.md (bench/make_results.py) on constructed records: the paper's
+numbers (bench/paper.py) beside ours, the record picked per cell, the binomial SE, the latency join."""
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import re
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def load_make_results():
+    spec = importlib.util.spec_from_file_location("make_results", ROOT / "bench" / "make_results.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["make_results"] = module     # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+make_results = load_make_results()
+paper = make_results.paper                   # bench/paper.py, as the generator imports it
+
+
+def write(path: Path, records: list[dict]) -> None:
+    path.write_text("".join(json.dumps(r) + "\n" for r in records))
+
+
+def lat(substrate: str, scale: str, ms: float, device: str = "GPU-A", **extra) -> dict:
+    return {"substrate": substrate, "scale": scale, "dtype": "bfloat16", "impl": "jax", "batch": 1,
+            "mean_ms": ms, "std_ms": 0.1, "params": 1, "device": device, "date": "d", "git_commit": "c", **extra}
+
+
+def ok(substrate: str, suite: str, p: float, n: int, **extra) -> dict:
+    return {"substrate": substrate, "scale": "sim", "suite": suite, "episodes": n, "success_rate": p,
+            "train_minutes": 10, "device": "GPU-A", "date": "d", "git_commit": "c", "command": "x", **extra}
+
+
+def section(text: str, title: str) -> list[str]:
+    """The lines of one '## ' section."""
+    start = text.index(f"## {title}")
+    end = text.find("\n## ", start + 1)
+    return text[start:end if end >= 0 else None].splitlines()
+
+
+def row(lines: list[str], *first: str) -> list[str]:
+    """The cells of the table row whose first cells are `first`."""
+    for line in lines:
+        cells = [c.strip() for c in line.strip().strip("|").split(" | ")]
+        if line.startswith("|") and cells[:len(first)] == list(first):
+            return cells
+    raise AssertionError(f"no row {first} in:\n" + "\n".join(lines))
+
+
+# ----------------------------------------------------------------------------- the paper's data
+
+def test_paper_keys_are_our_substrates_and_latency_cells():
+    from effvla_jax import policy, scales
+
+    assert paper.SUBSTRATES == policy.SUBSTRATES
+    for substrate, scale in paper.CELLS:
+        assert substrate in policy.SUBSTRATES and len(scales.parse_scale(scale)) == 3
+    assert set(paper.CELLS) <= set(scales.paper_cells())       # `latency --all` times every paper cell
+    # A sweep shrinks one module of V/L/A from l.
+    assert paper.CELLS[("effvla", "l/l/s")].label == "EffVLA, A = s"
+    assert paper.CELLS[("effvla", "l/s/l")].label == "EffVLA, L = s"
+    assert paper.CELLS[("effvla", "s/l/l")].label == "EffVLA, V = s"
+    assert paper.CELLS[("pi0", "l/s/l")].latency_ms == 76.5
+    assert paper.CELLS[("fast", "l/l/l")].latency_ms is None and "5x" in paper.CELLS[("fast", "l/l/l")].note
+
+
+def test_paper_numbers_match_paper_md():
+    md = ROOT.parent / "shared" / "PAPER.md"
+    if not md.exists():
+        pytest.skip("PAPER.md is not beside this checkout")
+    text = md.read_text()
+    table = text[text.index("## Headline numbers"):].split("\n## ")[0]
+    numbers = set(re.findall(r"\d+\.\d", table))
+    for cell in paper.CELLS.values():
+        if cell.note == "not reported":                        # from the full text's tab:substrates
+            continue
+        assert f"{cell.plus_pct:.1f}" in numbers, cell
+        assert cell.latency_ms is None or f"{cell.latency_ms:.1f}" in numbers, cell
+
+
+# ----------------------------------------------------------------------------- latency vs the paper
+
+def test_latency_table_puts_the_paper_beside_our_best_record_per_device(tmp_path: Path):
+    write(tmp_path / "latency.jsonl", [
+        lat("effvla", "l/l/l", 20.0),                                        # 1: unfused
+        lat("effvla", "l/l/l", 15.0, fused=True),                            # 2: best on GPU-A
+        lat("prefix", "l/l/l", 5.0, prefix_tokens=560),                      # 3: not the full model
+        {**lat("effvla", "l/l/l", 3.0), "dtype": "float32"},                 # 4: not bf16
+        {**lat("effvla", "l/l/l", 2.0), "batch": 8},                         # 5: not batch 1
+        lat("effvla", "l/l/l", 12.0, device="GPU-B", layout="packed", tag="aot"),  # 6: best on GPU-B
+        lat("effvla", "l/l/l", 13.0, device="GPU-B", layout="fused"),        # 7
+        lat("effvla", "sim", 1.5),                                           # 8: no paper cell
+    ])
+    lines = section(make_results.render(tmp_path), "Latency vs the paper")
+    header = next(line for line in lines if line.startswith("| paper cell"))
+    assert header.endswith("| ours ms, GPU-A | ours ms, GPU-B |")
+    assert row(lines, "EffVLA", "effvla", "l/l/l") == [
+        "EffVLA", "effvla", "l/l/l", "79.8", "39.2",
+        "15.00 jax/fused ([latency.jsonl:2](results/latency.jsonl#L2))",
+        "12.00 jax/packed, tag aot ([latency.jsonl:6](results/latency.jsonl#L6))"]
+    assert row(lines, "-", "effvla", "sim")[3:] == [
+        "-", "-", "1.50 jax/unfused ([latency.jsonl:8](results/latency.jsonl#L8))", "-"]
+    rows = [line for line in lines if line.startswith("| ") and not line.startswith("| paper cell")]
+    assert len(rows) == len(paper.CELLS) + 1 and rows[-1].startswith("| - | effvla | sim")   # paper rows first
+
+
+def test_a_paper_cell_without_records_shows_a_dash(tmp_path: Path):
+    write(tmp_path / "latency.jsonl", [lat("effvla", "l/l/l", 15.0)])
+    lines = section(make_results.render(tmp_path), "Latency vs the paper")
+    assert row(lines, "OFT (MLP)", "oft", "l/l/l") == ["OFT (MLP)", "oft", "l/l/l", "79.0", "40.1", "-"]
+    assert row(lines, "FAST", "fast", "l/l/l")[3:] == ["57.7", "~5x EffVLA", "-"]
+
+
+def test_no_latency_records_still_lists_the_paper(tmp_path: Path):
+    lines = section(make_results.render(tmp_path), "Latency vs the paper")
+    assert row(lines, "EffVLA, V = s", "effvla", "s/l/l")[3:] == ["76.4", "36.4", "-"]
+
+
+# ----------------------------------------------------------------------------- substrates at sim scale
+
+def test_binomial_se():
+    assert math.isclose(100 * make_results.binomial_se(0.5, 500), 2.236, abs_tol=1e-3)
+    assert make_results.binomial_se(1.0, 50) == 0.0
+
+
+def test_substrate_table_computes_se_pools_plus_and_joins_latency(tmp_path: Path):
+    write(tmp_path / "policy_success.jsonl", [
+        ok("effvla", "libero_spatial", 0.5, 500),                            # 1
+        ok("effvla", "libero_object", 0.6, 250),                             # 2: pooled with 3
+        ok("effvla", "libero_object", 0.8, 250),                             # 3
+        ok("effvla", "plus:libero_spatial", 0.4, 300),                       # 4: a LIBERO-Plus grid
+        ok("effvla", "libero_object", 0.2, 100, axis="camera", level=1),     # 5: a cell of plus:libero_object
+        ok("oft", "libero_spatial", 0.9, 100, device="GPU-C"),               # 6
+        ok("pi0", "libero_spatial", None, 100),                              # 7: no rate: skipped
+    ])
+    write(tmp_path / "latency.jsonl", [
+        lat("effvla", "sim", 3.0, device="GPU-B"),                           # 1: faster, other device
+        lat("effvla", "sim", 4.0),                                           # 2: the success records' device
+        lat("oft", "sim", 2.5, device="GPU-B"),                              # 3: oft only measured elsewhere
+    ])
+    lines = section(make_results.render(tmp_path), "Substrates at `sim` scale")
+    header = next(line for line in lines if line.startswith("| substrate"))
+    assert header == ("| substrate | scale | libero_spatial % | libero_object % | plus:libero_spatial % | "
+                      "plus:libero_object % | LIBERO-Plus pooled % | latency ms | train min | "
+                      "paper LIBERO-Plus % (l/l/l) | records |")
+    eff = row(lines, "effvla", "sim")
+    assert eff[2] == "50.0 ± 2.24 (500)"                                    # sqrt(.25 / 500) = 2.24 points
+    assert eff[3] == f"70.0 ± {100 * math.sqrt(0.21 / 500):.2f} (500)"      # episode-weighted pool
+    assert eff[4:6] == ["40.0 ± 2.83 (300)", "20.0 ± 4.00 (100)"]
+    assert eff[6] == f"35.0 ± {100 * math.sqrt(0.35 * 0.65 / 400):.2f} (400)"   # (120 + 20) / 400
+    assert eff[7] == "4.00 ([latency.jsonl:2](results/latency.jsonl#L2))"  # same device beats faster elsewhere
+    assert eff[8:] == ["10", "79.8", "[policy_success.jsonl:1-5](results/policy_success.jsonl#L1-L5)"]
+    oft = row(lines, "oft", "sim")
+    assert oft[2:4] == ["90.0 ± 3.00 (100)", "-"]
+    assert oft[7] == "2.50 ([latency.jsonl:3](results/latency.jsonl#L3)) on GPU-B"
+    assert oft[9:] == ["79.0", "[policy_success.jsonl:6](results/policy_success.jsonl#L6)"]
+    assert not any(line.startswith("| pi0") for line in lines)
+
+
+def test_a_grid_given_twice_is_an_error(tmp_path: Path):
+    write(tmp_path / "policy_success.jsonl", [ok("effvla", "plus:libero_spatial", 0.4, 300),
+                                              ok("effvla", "libero_spatial", 0.2, 70, axis="camera")])
+    with pytest.raises(SystemExit, match="count twice"):
+        make_results.render(tmp_path)
+
+
+def test_no_policy_success_file_is_one_line(tmp_path: Path):
+    write(tmp_path / "latency.jsonl", [lat("effvla", "sim", 1.0)])
+    lines = [line for line in section(make_results.render(tmp_path), "Substrates at `sim` scale") if line.strip()]
+    assert len(lines) == 2 and lines[1].startswith("No `policy_success.jsonl` yet")
