@@ -219,7 +219,7 @@ def policy_factory(name: str, obs_format: str | None, replan: int | None, seed: 
         if kind == "ckpt":
             from effvla_jax import checkpoint
 
-            params, cfg, _ = checkpoint.load(resolve_checkpoint(rest))
+            params, cfg, _ = checkpoint.load(checkpoint.resolve(rest))
         else:
             params, cfg = effvla_policy.random_init(kind, rest, seed)
         fmt = fmt_lib.parse(obs_format or "effvla", size=None if obs_format else cfg.vision.image_size)
@@ -258,27 +258,6 @@ def run_line(stats: dict, n_cells: int) -> str:
     rate = stats["env_steps"] / stats["rollout_s"] if stats.get("rollout_s") else 0.0
     return (f"{stats['env_steps']} env steps in {stats['rollout_s']:.1f} s of rollouts ({rate:.3g}/s) "
             f"+ {stats['compile_s']:.1f} s compile")
-
-
-def resolve_checkpoint(path: str) -> Path:
-    """A checkpoint directory as given, or a train.py run directory's final/ (else its newest
-    ckpt/step_*), saying on stderr which one it took."""
-    from effvla_jax import checkpoint
-
-    p = Path(path)
-    if not p.exists():
-        raise ValueError(f"checkpoint {path!r} does not exist")
-    if checkpoint.is_checkpoint(p):
-        return p
-    latest = p / "ckpt" / "LATEST"
-    for cand, what in ((p / "final", "the run's final checkpoint"),
-                       (p / "ckpt" / latest.read_text().strip() if latest.is_file() else None,
-                        "the run's newest step checkpoint (no final/ yet)")):
-        if cand is not None and checkpoint.is_checkpoint(cand):
-            print(f"[eval] ckpt:{path} is a run directory: using {cand} ({what})", file=sys.stderr)
-            return cand
-    raise ValueError(f"{path} is neither a checkpoint (config.json + params.safetensors) nor a train.py run "
-                     "directory with final/ or ckpt/LATEST")
 
 
 def _with_replan(spec, replan: int):

@@ -78,6 +78,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--demo-keep-failed", action="store_true", help=argparse.SUPPRESS)    # tests
     p.add_argument("--out", default=None, help="run directory (default runs/<substrate>-<scale>-<stage>)")
     p.add_argument("--init", default=None, help="start from this checkpoint's params (e.g. the stage-A result)")
+    p.add_argument("--backbone", default=None, metavar="CKPT_OR_RUN_DIR",
+                   help="vision, projector and LM from this checkpoint (a run directory: its final/) of any "
+                        "substrate; VLM-init heads start from its LM's last layers, other heads random; fresh optimiser")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from ckpt/LATEST")
     p.add_argument("--batch", type=int, default=64, help="global batch per optimiser update")
     p.add_argument("--accum", type=int, default=1, help="micro-batches per update (batch / accum each)")
@@ -192,6 +195,33 @@ def load_demos(spec: str | None, a: argparse.Namespace):
         raise SystemExit(f"train.py: {e}") from None
 
 
+def backbone_path(spec: str, cfg: policy.PolicyConfig) -> Path:
+    """--backbone: the checkpoint (a run directory: its final/, as eval.py resolves it), its vision and
+    language configs checked against the new policy's from config.json alone (before any demos are made)."""
+    from effvla_jax import backbone_init
+
+    try:                        # BackboneError, CheckpointError and a bad path are ValueErrors: one line
+        path = checkpoint.resolve(spec)
+        backbone_init.check_checkpoint(path, cfg)
+    except ValueError as e:
+        raise SystemExit(f"train.py: --backbone {spec}: {e}") from None
+    return Path(path)
+
+
+def load_backbone(path: Path, spec: str, cfg: policy.PolicyConfig, seed: int) -> tuple[dict, dict]:
+    """policy.create(seed) with the vision tower, projector and LM of checkpoint `path` and a VLM-init
+    head from that LM (effvla_jax.backbone_init); returns (params, where the backbone came from)."""
+    from effvla_jax import backbone_init
+
+    try:
+        params, info = backbone_init.init_policy(jax.random.PRNGKey(seed), cfg, path)
+    except ValueError as e:
+        raise SystemExit(f"train.py: --backbone {spec}: {e}") from None
+    print(f"[train] --backbone: {', '.join(info['loaded'])} from {info['path']} ({info['substrate']} "
+          f"{info['scale']}, step {info['step']}); head: {info['head']}", file=sys.stderr)
+    return params, {"given": spec, **info}
+
+
 def fit_fast(cfg: policy.PolicyConfig, data, norm: ActionNorm, seed: int, n: int = 8192) -> policy.PolicyConfig:
     """Fit the FAST BPE on normalised action chunks of the corpus (a random subset of frames)."""
     from effvla_jax import fast_tokenizer
@@ -244,6 +274,7 @@ def train(a: argparse.Namespace) -> dict:
     out = Path(a.out or f"runs/{a.substrate}-{a.scale.replace('/', '')}-{a.stage}")
     run = Run(out)
     start_step, meta0, last = 0, {}, None
+    backbone = None             # --backbone: where the vision tower, projector and LM came from
     if a.resume:
         last = run.latest()
         if last is None:
@@ -257,13 +288,18 @@ def train(a: argparse.Namespace) -> dict:
         norm = ActionNorm.from_meta(meta0["obs"]["action_norm"])
         start_step, total = int(meta0["step"]), int(meta0["total_steps"])
         warmup = int(meta0["warmup_steps"])
+        backbone = meta0.get("backbone")
     else:
         if (out / "ckpt" / "LATEST").exists():
             raise SystemExit(f"train.py: {out} already holds a run; pass --resume or another --out")
+        if a.init and a.backbone:
+            raise SystemExit("train.py: --init and --backbone exclude each other (--init already holds a backbone)")
+        bb_path = backbone_path(a.backbone, build_config(a)) if a.backbone else None
         data = load_demos(a.data, a)
         norm = ActionNorm.fit(data.all_actions(), a.action_norm)
         if a.init:
-            params, cfg, _ = checkpoint.load(a.init)
+            params, cfg, meta_init = checkpoint.load(a.init)
+            backbone = meta_init.get("backbone")      # an --init run from a --backbone run keeps its provenance
             if cfg.substrate != a.substrate:
                 raise SystemExit(f"train.py: --init {a.init} is a {cfg.substrate!r} checkpoint, not {a.substrate!r}")
             cfg = dataclasses.replace(cfg, compute_dtype=a.compute_dtype or cfg.compute_dtype)
@@ -271,7 +307,10 @@ def train(a: argparse.Namespace) -> dict:
             cfg = build_config(a)
             if cfg.substrate == "fast":
                 cfg = fit_fast(cfg, data, norm, a.seed)
-            params = policy.create(jax.random.PRNGKey(a.seed), cfg)
+            if a.backbone:
+                params, backbone = load_backbone(bb_path, a.backbone, cfg, a.seed)
+            else:
+                params = policy.create(jax.random.PRNGKey(a.seed), cfg)
         # With --minutes and no --steps the count is fixed after calibration; until then "unbounded".
         total = a.steps if a.steps is not None else (10**9 if a.minutes else 20000)
         warmup = a.warmup if a.warmup is not None else min(500, max(min(total, 20000) // 20, 0))
@@ -302,6 +341,8 @@ def train(a: argparse.Namespace) -> dict:
     flops = flops_per_step(cfg, opt_cfg, mask, aug, a, params, opt_state, b0)
     peak = peak_flops(a.peak_tflops)
     args_rec = {**vars(a), "total_steps": total, "warmup_steps": opt_cfg.warmup_steps}
+    if backbone:
+        args_rec["backbone_source"] = backbone
     out.mkdir(parents=True, exist_ok=True)
     (out / "args.json").write_text(json.dumps(args_rec, indent=1))
     meta_base = {"train": {k: getattr(a, k) for k in ("substrate", "scale", "stage", "batch", "accum", "seed",
@@ -311,6 +352,8 @@ def train(a: argparse.Namespace) -> dict:
                                                       "demo_max_steps", "demo_keep_failed")},
                  "obs": obs_meta(cfg, norm, data.cameras[:cfg.num_images], data.image_size),
                  "demo_counts": data.counts, "warmup_steps": opt_cfg.warmup_steps, "command": a.command}
+    if backbone:
+        meta_base["backbone"] = backbone
     print(f"[train] {a.substrate} {cfg.scale} stage {a.stage}: {n_params / 1e6:.1f}M params "
           f"({n_train / 1e6:.1f}M trainable), {len(data)} frames, batch {a.batch} x accum {a.accum} "
           f"on {jax.local_device_count()} {jax.devices()[0].device_kind}, steps {start_step}->{total}",

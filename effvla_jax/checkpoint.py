@@ -23,6 +23,7 @@ import dataclasses
 import json
 import os
 import shutil
+import sys
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -141,6 +142,25 @@ def save(path: str | os.PathLike, params: Any, cfg: policy.PolicyConfig, meta: d
 
 def is_checkpoint(path: str | os.PathLike) -> bool:
     return (Path(path) / "config.json").is_file() and (Path(path) / "params.safetensors").is_file()
+
+
+def resolve(path: str | os.PathLike, log: Any = None) -> Path:
+    """A checkpoint directory as given, or a train.py run directory's final/ (else its newest
+    ckpt/step_*), saying on `log` (default stderr) which one it took. ValueError if neither."""
+    p = Path(path)
+    if not p.exists():
+        raise ValueError(f"checkpoint {str(path)!r} does not exist")
+    if is_checkpoint(p):
+        return p
+    latest = p / "ckpt" / "LATEST"
+    for cand, what in ((p / "final", "the run's final checkpoint"),
+                       (p / "ckpt" / latest.read_text().strip() if latest.is_file() else None,
+                        "the run's newest step checkpoint (no final/ yet)")):
+        if cand is not None and is_checkpoint(cand):
+            print(f"[checkpoint] {path} is a run directory: using {cand} ({what})", file=log or sys.stderr)
+            return cand
+    raise ValueError(f"{path} is neither a checkpoint (config.json + params.safetensors) nor a train.py run "
+                     "directory with final/ or ckpt/LATEST")
 
 
 def _read_config(path: Path) -> dict:

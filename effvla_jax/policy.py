@@ -193,7 +193,7 @@ def create(key: jax.Array, cfg: PolicyConfig) -> Params:
     """Random params {'vision', 'projector', 'language', 'head'} in cfg.param_dtype.
 
     VLM-init substrates get head layers copied from the (here random) LM; after loading real
-    backbone weights call `vlm_init` again.
+    backbone weights call `vlm_init` again (effvla_jax.backbone_init does both: train.py --backbone).
     """
     dtype = as_dtype(cfg.param_dtype)
     kv, kp1, kp2, kl, kh = jax.random.split(key, 5)

@@ -64,11 +64,11 @@ def test_ckpt_policy_accepts_a_run_directory(tmp_path, capsys):
     run = tmp_path / "run"
     checkpoint.save(run / "ckpt" / "step_0000005", params, cfg, {"step": 5})
     (run / "ckpt" / "LATEST").write_text("step_0000005")
-    assert eval_cli.resolve_checkpoint(str(run)) == run / "ckpt" / "step_0000005"
+    assert checkpoint.resolve(str(run)) == run / "ckpt" / "step_0000005"
     assert "no final/ yet" in capsys.readouterr().err
     checkpoint.save(run / "final", params, cfg, {"step": 9})
-    assert eval_cli.resolve_checkpoint(str(run)) == run / "final"
-    assert eval_cli.resolve_checkpoint(str(run / "final")) == run / "final"
+    assert checkpoint.resolve(str(run)) == run / "final"
+    assert checkpoint.resolve(str(run / "final")) == run / "final"
     factory, fmt = eval_cli.policy_factory(f"ckpt:{run}", None, None, 0)
     assert factory(None).chunk == cfg.chunk and fmt.size == cfg.vision.image_size
     (tmp_path / "empty").mkdir()

@@ -22,7 +22,7 @@ from effvla_jax import checkpoint, optim, policy, scales  # noqa: E402
 from effvla_jax import train_data as TD  # noqa: E402
 from effvla_jax import train_step as TS  # noqa: E402
 from effvla_jax.weights import CheckpointError  # noqa: E402
-from test_demos import _write  # noqa: E402
+from demo_helpers import write_constructed_demos as _write  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -4,33 +4,16 @@ from __future__ import annotations
 import json
 import math
 import shutil
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from mjx_tasks.assets import demo_format
-from mjx_tasks.expert import demos
-
-
-def _episode(rng, task: int, T: int, R: int, K: int, cams=("agentview", "wrist")) -> demo_format.Episode:
-    nf = math.ceil(T / K)
-    return demo_format.Episode(task=task, init=int(rng.integers(50)), success=True,
-                               proprio=rng.standard_normal((T, 8)).astype(np.float32),
-                               actions=rng.uniform(-1, 1, (T, 7)).astype(np.float32),
-                               images={c: rng.integers(0, 256, (nf, R, R, 3), np.uint8) for c in cams})
-
-
-def _write(tmp_path, R=16, K=2, n=5, shard_episodes=2, seed=0):
-    rng = np.random.default_rng(seed)
-    w = demo_format.ShardWriter(tmp_path / "d", ("agentview", "wrist"), R, K, shard_episodes)
-    t0 = w.task_index("libero_spatial", 3, "pick up the bowl")
-    t1 = w.task_index("libero_object", 0, "pick up the soup")
-    eps = [_episode(rng, [t0, t1][i % 2], int(rng.integers(3, 12)), R, K) for i in range(n)]
-    for e in eps:
-        w.add(e, keep=True)
-    w.add(_episode(rng, t0, 4, R, K), keep=False)           # a failed episode: counted, not stored
-    w.flush()
-    return w, eps
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # tests/: demo_helpers
+from demo_helpers import constructed_episode as _episode, write_constructed_demos as _write  # noqa: E402
+from mjx_tasks.assets import demo_format  # noqa: E402
+from mjx_tasks.expert import demos  # noqa: E402
 
 
 def test_roundtrip_identical(tmp_path):
