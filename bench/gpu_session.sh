@@ -40,6 +40,11 @@ for part in "$@"; do
     latency:effvla) python eval.py latency --substrate effvla --scale l/l/l --dtype bf16 --prefix \
                       --out "$RESULTS/latency.jsonl" ;;
     latency:torch) python bench/latency_torch.py --out "$RESULTS/latency.jsonl" ;;
+    # Per-chunk time and chunks/s at evaluation batch sizes (issue 23 item 4), until memory runs out.
+    latency:batches) for s in sim l/l/l; do
+                       python eval.py latency --substrate effvla --scale $s --dtype bf16 --fuse-projections \
+                         --batches 1,8,64,256,1024,4096 --runs 20 --warmup 3 --out "$RESULTS/latency.jsonl"
+                     done ;;
     latency:all) python eval.py latency --all --dtype bf16 --fuse-projections --runs 30 --warmup 3 \
                    --out "$RESULTS/latency.jsonl" ;;
     latency:layouts) python bench/latency_variants.py --only layouts,dsf --runs 30 --warmup 3 --timeout 280 \

@@ -151,16 +151,17 @@ def _summary(times: list[float]) -> dict[str, float]:
 
 def profile(cfg: policy.PolicyConfig, dtype: str = "bfloat16", runs: int = 100, warmup: int = 10,
             *, attn_impl: str = "auto", layout: str = "unfused", head_attn_impl: str | None = None,
-            seed: int = 0, base_params: policy.Params | None = None) -> dict:
-    """Latency of `policy.act` at batch 1 (see the module docstring) with the params in `layout`
-    (LAYOUTS); `base_params`: reuse these random params (random_params' layout and dtype) instead of
-    drawing new ones, to time several layouts in one process."""
+            seed: int = 0, base_params: policy.Params | None = None, batch: int = 1) -> dict:
+    """Latency of `policy.act` at `batch` (the paper's protocol: 1; larger batches are what an evaluation
+    with the policy in the loop runs, see `chunks_per_s`) with the params in `layout` (LAYOUTS);
+    `base_params`: reuse these random params (random_params' layout and dtype) instead of drawing new
+    ones, to time several layouts or batches in one process."""
     lay = layout_of(layout)
     cfg = prepare(cfg, dtype, attn_impl, lay.scan, head_attn_impl)
     raw = random_params(cfg, seed) if base_params is None else base_params
     params = inference_params(raw, layout)
     jax.block_until_ready(params)
-    obs = latency_obs(cfg, 1, seed)
+    obs = latency_obs(cfg, batch, seed)
     key = jax.random.PRNGKey(seed)
     act = jax.jit(policy.act, static_argnums=1)
     t0 = time.perf_counter()
@@ -174,14 +175,15 @@ def profile(cfg: policy.PolicyConfig, dtype: str = "bfloat16", runs: int = 100, 
     del raw
     times, out = time_fn(lambda: act(params, cfg, obs, key), runs, warmup)
     chunk, aux = out
-    if chunk.shape != (1, cfg.chunk, cfg.action_dim) or not bool(jnp.all(jnp.isfinite(chunk))):
+    if chunk.shape != (batch, cfg.chunk, cfg.action_dim) or not bool(jnp.all(jnp.isfinite(chunk))):
         raise RuntimeError(f"latency: act returned a bad chunk {chunk.shape} for {cfg.substrate}")
     res = {"substrate": cfg.substrate, "scale": cfg.scale, "dtype": cfg.compute_dtype, "impl": "jax",
            **_summary(times), "params": policy.count_params(params), "runs": runs, "warmup": warmup,
            "compile_s": compile_s, "attn_impl": cfg.language.attn_impl,
            "head_attn_impl": cfg.head.attn_impl or cfg.language.attn_impl,
            "scan_layers": cfg.language.scan_layers, "fused": lay.fuse, "stacked": lay.stack,
-           "vectors_packed": lay.vec, "layout": layout, "batch": 1, "chunk": cfg.chunk, "flops": flops}
+           "vectors_packed": lay.vec, "layout": layout, "batch": batch, "chunk": cfg.chunk, "flops": flops}
+    res["chunks_per_s"] = batch / (res["mean_ms"] * 1e-3)
     if flops:
         res["tflop_per_s"] = flops / (res["mean_ms"] * 1e-3) / 1e12
     if "decode_steps" in aux:
@@ -248,6 +250,21 @@ def profile_prefix(cfg: policy.PolicyConfig, dtype: str = "bfloat16", runs: int 
 
 # ----------------------------------------------------------------------------- records / CLI
 
+def parse_batches(text: str) -> list[int]:
+    """'1,8,64' -> [1, 8, 64] (ascending, so an out-of-memory size ends the sweep); one-line errors."""
+    try:
+        sizes = sorted({int(x) for x in text.split(",") if x.strip()})
+    except ValueError:
+        raise SystemExit(f"eval.py latency: --batches wants a comma list of integers, got {text!r}") from None
+    if not sizes or sizes[0] < 1:
+        raise SystemExit(f"eval.py latency: --batches sizes must be >= 1, got {text!r}")
+    return sizes
+
+
+def _out_of_memory(e: Exception) -> bool:
+    return "RESOURCE_EXHAUSTED" in str(e) or "out of memory" in str(e).lower()
+
+
 def parse_layouts(args: argparse.Namespace) -> list[str]:
     """--layouts, else the one layout --fuse-projections / --scan-layers name."""
     if not args.layouts:
@@ -290,16 +307,19 @@ def append_jsonl(path: str, records: list[dict]) -> None:
 
 
 def format_table(results: list[dict]) -> str:
-    head = f"{'substrate':<12} {'scale':<8} {'dtype':<9} {'impl':<14} {'mean ms':>9} {'std ms':>8} " \
-           f"{'params':>9} {'compile s':>9}"
+    head = f"{'substrate':<12} {'scale':<8} {'dtype':<9} {'impl':<14} {'batch':>6} {'mean ms':>9} {'std ms':>8} " \
+           f"{'chunks/s':>10} {'params':>9} {'compile s':>9}"
     lines = [head, "-" * len(head)]
     for r in results:
         impl = r["impl"] + (f"/{r['layout']}" if r.get("layout", "unfused") != "unfused" else "")
         if r.get("prefix_outputs"):                  # the two prefix rows: KV cache out vs a scalar out
             impl += f" ->{r['prefix_outputs']}"
-        lines.append(f"{r['substrate']:<12} {r['scale']:<8} {r['dtype']:<9} {impl:<14} "
-                     f"{r['mean_ms']:>9.2f} {r['std_ms']:>8.2f} {r['params'] / 1e6:>8.1f}M "
-                     f"{r.get('compile_s', float('nan')):>9.1f}")
+        lead = f"{r['substrate']:<12} {r['scale']:<8} {r['dtype']:<9} {impl:<14} {r.get('batch', 1):>6} "
+        if r.get("fits") is False:
+            lines.append(lead + "does not fit in device memory")
+            continue
+        lines.append(lead + f"{r['mean_ms']:>9.2f} {r['std_ms']:>8.2f} {r.get('chunks_per_s', float('nan')):>10.1f} "
+                     f"{r['params'] / 1e6:>8.1f}M {r.get('compile_s', float('nan')):>9.1f}")
     return "\n".join(lines)
 
 
@@ -331,6 +351,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--layouts", default=None,
                     help=f"comma-separated param layouts timed on the same random weights in one process, of "
                          f"{', '.join(LAYOUTS)} (overrides --fuse-projections / --scan-layers)")
+    ap.add_argument("--batches", default="1",
+                    help="comma list of batch sizes (the paper's latency is batch 1); sizes past the first that "
+                         "runs out of device memory are recorded as fits=false and skipped")
     ap.add_argument("--out", help="append one JSON line per measurement to this file")
     ap.add_argument("--tag", default=None, help="label stored in every record (e.g. the XLA flags tried)")
     return ap
@@ -350,13 +373,27 @@ def main(argv: list[str] | None = None, command: str | None = None) -> list[dict
         if args.out:  # per measurement, so a run stopped at a time limit keeps what it measured
             append_jsonl(args.out, results[-1:])
 
+    batches = parse_batches(args.batches)
     for sub, scale in todo:
         cfg = scales.make_config(sub, scale)
-        base = None if len(layouts) == 1 else random_params(prepare(cfg, args.dtype), 0)
+        many = len(layouts) > 1 or len(batches) > 1
+        base = random_params(prepare(cfg, args.dtype), 0) if many else None
         for layout in layouts:
-            keep(profile(cfg, args.dtype, args.runs, args.warmup, attn_impl=args.attn_impl, layout=layout,
-                         head_attn_impl=args.head_attn_impl, base_params=base))
-            print(format_table(results[-1:]).splitlines()[-1], flush=True)
+            for i, b in enumerate(batches):
+                try:
+                    r = profile(cfg, args.dtype, args.runs, args.warmup, attn_impl=args.attn_impl, layout=layout,
+                                head_attn_impl=args.head_attn_impl, base_params=base, batch=b)
+                except Exception as e:  # noqa: BLE001 - only device-memory exhaustion is a result
+                    if not _out_of_memory(e):
+                        raise
+                    for big in batches[i:]:
+                        keep({"substrate": sub, "scale": scale, "dtype": args.dtype, "impl": "jax", "layout": layout,
+                              "batch": big, "fits": False, "error": str(e).splitlines()[0][:200]})
+                    print(f"[latency] {sub} {scale} {layout}: batch {b} does not fit; larger batches skipped",
+                          file=sys.stderr)
+                    break
+                keep({**r, "fits": True})
+                print(format_table(results[-1:]).splitlines()[-1], flush=True)
         del base
     if args.prefix:
         scale = todo[0][1] if args.scale in scales.OURS else "l/l/l"

@@ -133,3 +133,26 @@ def test_prefix_rows_are_labelled_by_their_output():
              "std_ms": 0.1, "params": 1e6, "prefix_outputs": o} for o in ("kv", "scalar")]
     lines = latency.format_table(rows).splitlines()[2:]
     assert "->kv" in lines[0] and "->scalar" in lines[1] and lines[0] != lines[1]
+
+
+def test_batch_sweep_records_chunks_per_s_and_stops_at_out_of_memory(tmp_path, monkeypatch):
+    out = tmp_path / "lat.jsonl"
+    recs = latency.main(["--substrate", "effvla", "--scale", "tiny", "--runs", "2", "--warmup", "1",
+                         "--batches", "4,1", "--out", str(out)])
+    assert [r["batch"] for r in recs] == [1, 4] and all(r["fits"] for r in recs)
+    assert all(r["chunks_per_s"] == pytest.approx(r["batch"] / (r["mean_ms"] * 1e-3)) for r in recs)
+    assert [json.loads(line)["batch"] for line in out.read_text().splitlines()] == [1, 4]
+    real = latency.profile
+
+    def exhausted_above_2(*args, batch=1, **kw):   # a device that holds batch 2 at most
+        if batch > 2:
+            raise RuntimeError("RESOURCE_EXHAUSTED: Out of memory while trying to allocate")
+        return real(*args, batch=batch, **kw)
+
+    monkeypatch.setattr(latency, "profile", exhausted_above_2)
+    recs = latency.main(["--substrate", "effvla", "--scale", "tiny", "--runs", "1", "--warmup", "1",
+                         "--batches", "2,8,64"])
+    assert [(r["batch"], r["fits"]) for r in recs] == [(2, True), (8, False), (64, False)]
+    assert "does not fit" in latency.format_table(recs)
+    with pytest.raises(SystemExit, match="--batches"):
+        latency.main(["--substrate", "effvla", "--scale", "tiny", "--batches", "0,4"])
