@@ -11,6 +11,7 @@ class Progress:
         self.stream = stream or sys.stderr
         self.n, self.t0, self.last, self.min_interval = 0, time.perf_counter(), 0.0, min_interval
         self.postfix = ""
+        self.drawn = None       # (n, postfix) last written: close() does not write the same state twice
 
     def update(self, k: int = 1, postfix: str | None = None) -> None:
         self.n += k
@@ -31,9 +32,11 @@ class Progress:
                f" eta {eta} {rate:.2f} {self.unit}/s {self.postfix}")
         self.stream.write(msg)
         self.stream.flush()
+        self.drawn = (self.n, self.postfix)
 
     def close(self) -> None:
-        self._draw(time.perf_counter())
+        if self.drawn != (self.n, self.postfix):   # on a pipe "\r" overwrites nothing: no duplicate last line
+            self._draw(time.perf_counter())
         self.stream.write("\n")
         self.stream.flush()
 
