@@ -100,6 +100,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                         "worker thread while the current one runs; same results)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.add_argument("--verbose", action="store_true", help="also Warp's kernel-module load messages")
+    from effvla_jax import multihost
+
+    multihost.add_flags(p)   # --coordinator, --num-processes, --process-id: the cells split over processes
     return p.parse_args(argv)
 
 
@@ -303,6 +306,9 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
         import mjx_tasks
 
         mjx_tasks.set_warp_logging(True)
+    from effvla_jax import multihost
+
+    multihost.setup(a, "eval.py")   # before anything touches a JAX backend
     t_start = time.perf_counter()
     gpu = _on_gpu()
     try:
@@ -323,27 +329,30 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
     from mjx_tasks.assets.paths import git_commit
 
     name = a.name or default_run_name(g, a.policy, a.seed)
-    store = grid.ResultStore(Path(a.runs_dir) / name)
+    proc, n_proc = _process()
+    store = grid.ResultStore(Path(a.runs_dir) / name, process=proc)
     result_config = {"cells": [grid.cell_dict(c) for c in g["cells"]], "policy": a.policy, "seed": a.seed,
                      "max_steps": g["max_steps"], "modes": g["modes"], "replan": a.replan,
                      "obs_format": fmt.name if fmt else None, "render_size": a.render_size or (fmt.size if fmt else 128),
                      "max_worlds": g["max_worlds"], "devices": a.devices}
     config = {"result_config": result_config, "command": "python eval.py " + " ".join(argv),
-              "git_commit": git_commit(), "device": _device_name(), "date": datetime.date.today().isoformat()}
+              "git_commit": git_commit(), "device": _device_name(), "date": datetime.date.today().isoformat(),
+              "processes": n_proc}
     store.open(config)
     rr = None
     if a.rerun:
         from mjx_tasks.eval import rerun_log
 
-        rr = rerun_log.open_recording(Path(a.rerun))
+        rr = rerun_log.open_recording(_process_path(Path(a.rerun), proc))
     cfg = engine.EngineConfig(cells=g["cells"], seed=a.seed, max_steps=g["max_steps"], max_worlds=g["max_worlds"],
                               devices=a.devices, render_size=result_config["render_size"], modes=g["modes"],
                               record=max(a.video, 1 if a.rerun else 0),
                               video_dir=store.root / "videos" if a.video else None, rerun=rr,
                               show_progress=not a.quiet, time_budget=a.time_budget,
-                              prefetch=not a.no_prefetch)
+                              prefetch=not a.no_prefetch, process_id=proc, num_processes=n_proc)
     extra = {"policy": a.policy, "seed": a.seed, "config_hash": grid.config_hash(result_config),
-             "device": config["device"], "git_commit": config["git_commit"], "date": config["date"]}
+             "device": config["device"], "git_commit": config["git_commit"], "date": config["date"],
+             "process": proc, "processes": n_proc}
     try:
         out = engine.run(cfg, factory, store, extra, runtimes)
     except KeyboardInterrupt:
@@ -352,7 +361,11 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
                          "to resume") from None
     if rr is not None:
         rr.flush()
-    records, stats = out["records"], out["stats"]
+    records, stats = gather_processes(store, g["cells"], out)
+    if proc != 0:   # process 0 writes the tables and the summary of the whole grid
+        print(f"[eval] process {proc} of {n_proc}: {run_line(out['stats'], len(out['records']))}; "
+              f"cells in {store.cells_path}", file=sys.stderr)
+        return {"run_dir": str(store.root), "process": proc, "processes": n_proc, **out["stats"]}
     paths = tables.write(records, store.root, grid.PLUS_AXES)
     ts = tables.per_suite(records, grid.PLUS_AXES)
     pooled = ts.cells[(tables.TOTAL, tables.TOTAL)]
@@ -374,13 +387,59 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
     _write_json(store.root / "summary.json", summary)
     if a.out:
         _write_json(Path(a.out), summary)
+    over = f" over {n_proc} processes" if n_proc > 1 else ""
     print(f"{pooled.successes}/{pooled.episodes} = {100 * pooled.rate:.1f} ± {100 * pooled.se:.1f} %  "
-          f"({run_line(stats, len(records))}); results in {store.root}")
+          f"({run_line(stats, len(records))}{over}); results in {store.root}")
     if a.record:
         append_records(Path(a.record), records, summary, g["max_steps"])
     if a.bench_record:
         append_bench(Path(a.bench_record), summary, g)
     return summary
+
+
+def _process() -> tuple[int, int]:
+    """(this process's index, process count) of the jax.distributed run; (0, 1) for a single process."""
+    import jax
+
+    return jax.process_index(), jax.process_count()
+
+
+def _process_path(path: Path, proc: int) -> Path:
+    """A file every process writes for itself: process 0 the path as given, process I > 0 NAME.p{I}.EXT."""
+    return path if proc == 0 else path.with_name(f"{path.stem}.p{proc}{path.suffix}")
+
+
+# Engine stats summed over processes, except those where the processes run side by side (the longest).
+_SUMMED_STATS = ("batches_run", "batches_total", "env_steps", "sim_steps")
+_TIMED_STATS = ("compile_s", "compile_overlapped_s", "rollout_s", "wall_s")
+
+
+def gather_processes(store, cells: list, out: dict) -> tuple[list[dict], dict]:
+    """The whole run's records (grid order) and stats, once every process has finished its share. The
+    stats' all-gather is also the barrier: after it, every process's cells are written (fsynced), and
+    process 0 reads them from the run directory. Counts are summed, seconds the longest process's (so
+    env_steps / rollout_s is the run's rate); the per-process figures are kept under "per_process"."""
+    import jax
+    import numpy as np
+    from effvla_jax import multihost
+
+    if jax.process_count() == 1:
+        return out["records"], out["stats"]
+    st = out["stats"]
+    counts = multihost.allgather(np.asarray([int(st[k]) for k in _SUMMED_STATS] + [int(st["stopped_early"])],
+                                            np.int32))
+    times = multihost.allgather(np.asarray([float(st[k]) for k in _TIMED_STATS], np.float32))
+    stats = dict(st)
+    for j, k in enumerate(_SUMMED_STATS):
+        stats[k] = int(counts[:, j].sum())
+    for j, k in enumerate(_TIMED_STATS):
+        stats[k] = float(times[:, j].max())
+    stats["stopped_early"] = bool(counts[:, -1].any())
+    stats["per_process"] = [{**{k: int(c[j]) for j, k in enumerate(_SUMMED_STATS)},
+                             **{k: float(t[j]) for j, k in enumerate(_TIMED_STATS)}} for c, t in zip(counts, times)]
+    stats["processes"] = jax.process_count()
+    done = store.finished()
+    return [done[c.id] for c in cells if c.id in done], stats
 
 
 def per_task_table(records: list[dict]) -> str:

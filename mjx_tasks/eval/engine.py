@@ -53,6 +53,8 @@ class EngineConfig:
     show_progress: bool = True
     time_budget: float | None = None     # seconds: start no new batch after this (the run stays resumable)
     prefetch: bool = True                # build + compile the next batch while the current one runs
+    process_id: int = 0                  # this process of a multi-process run (jax.distributed) ...
+    num_processes: int = 1               # ... of this many: each runs its share of the unfinished cells
 
 
 def cell_key(seed: int, cell: grid_lib.Cell) -> jax.Array:
@@ -214,12 +216,12 @@ def run(cfg: EngineConfig, policy_factory: PolicyFactory, store: grid_lib.Result
     # Batches hold a multiple of the device count (each device gets the same number of worlds).
     step = max(1, n_dev)
     max_worlds = max(step, cfg.max_worlds // step * step)
-    batches = grid_lib.plan(cells, _scene_of, max_worlds)
+    done = store.finished()
+    batches = _batches(cfg, done, max_worlds)
     first_batch_of: dict[int, int] = {}
     for b in batches:
         for j in b.jobs:
             first_batch_of.setdefault(j.cell, b.index)
-    done = store.finished()
     todo = [b for b in batches if any(cells[c].id not in done for c in b.cells)]
     pending: dict[int, list[dict]] = {}
     timing: dict[int, dict] = {}
@@ -296,6 +298,20 @@ def run(cfg: EngineConfig, policy_factory: PolicyFactory, store: grid_lib.Result
     stats["wall_s"] = time.perf_counter() - t_start
     records = [done[c.id] for c in cells if c.id in done]
     return {"records": records, "stats": stats}
+
+
+def _batches(cfg: EngineConfig, done: dict, max_worlds: int) -> list[grid_lib.Batch]:
+    """This process's batches. One process: the whole grid's plan (a resumed run re-runs the very same
+    batches). Several: the plan of this process's share of the cells unfinished now; every process must
+    have read the same finished cells, so none writes before all have read (the barrier)."""
+    if cfg.num_processes == 1:
+        return grid_lib.plan(cfg.cells, _scene_of, max_worlds)
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices("eval: finished cells read")
+    mine = grid_lib.share(cfg.cells, done, cfg.num_processes, cfg.process_id)
+    return grid_lib.plan_share(cfg.cells, mine, _scene_of, max_worlds)
 
 
 def _take(ahead: Future, cfg: EngineConfig, b: grid_lib.Batch, ctx: dict) -> _Prepared:

@@ -13,13 +13,19 @@ per task). The plan is a pure function of the grid, so a resumed run builds exac
 Results: runs/<name>/cells.jsonl, one JSON line per finished cell, appended and fsynced; a killed run
 leaves at most a torn last line, which `ResultStore.finished` ignores. Resume = run only the batches that
 hold an unfinished cell and write only the unfinished cells (nothing counted twice).
+
+Across processes (eval.py --num-processes N): `share` gives process I a contiguous run of the unfinished
+cells, balanced by episodes, and `plan_share` plans its batches from that share alone; process I appends
+to its own file (cells.jsonl for process 0, cells.p{I}.jsonl for the others), so no two processes ever
+write one file (O_APPEND is not atomic across the hosts of a network filesystem), and `finished` reads all
+of them, whichever process count wrote them.
 """
 from __future__ import annotations
 
 import hashlib
 import json
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
@@ -126,19 +132,56 @@ def plan(cells: Sequence[Cell], scene_of: Any, max_worlds: int) -> list[Batch]:
     return batches
 
 
+def share(cells: Sequence[Cell], finished: Iterable[str], num_processes: int, process_id: int) -> list[int]:
+    """Process `process_id`'s cells (indices into `cells`, in grid order): the unfinished cells cut into
+    `num_processes` contiguous runs of about equal episode count (a cell goes where its middle episode
+    falls). Contiguous, so a process touches few scenes (each scene builds and compiles once per process)."""
+    if not 0 <= process_id < num_processes:
+        raise ValueError(f"process {process_id} of {num_processes}")
+    done = set(finished)
+    todo = [i for i, c in enumerate(cells) if c.id not in done]
+    total = sum(cells[i].episodes for i in todo)
+    out, start = [], 0
+    for i in todo:
+        mid2 = 2 * start + cells[i].episodes          # twice the middle episode's position (integers only)
+        if mid2 * num_processes // (2 * total) == process_id:
+            out.append(i)
+        start += cells[i].episodes
+    return out
+
+
+def plan_share(cells: Sequence[Cell], indices: Sequence[int], scene_of: Any, max_worlds: int) -> list[Batch]:
+    """`plan` of the cells `indices` alone, with the jobs' cell numbers still indexing `cells`."""
+    batches = plan([cells[i] for i in indices], scene_of, max_worlds) if indices else []
+    return [replace(b, jobs=tuple(replace(j, cell=indices[j.cell]) for j in b.jobs)) for b in batches]
+
+
 def config_hash(config: dict) -> str:
     return hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:16]
 
 
 @dataclass
 class ResultStore:
-    """runs/<name>/: config.json (what produced the results) and cells.jsonl (one line per finished cell)."""
+    """runs/<name>/: config.json (what produced the results) and cells.jsonl (one line per finished cell);
+    in a multi-process run, process I > 0 appends to cells.p{I}.jsonl instead, and only process 0 writes
+    config.json."""
     root: Path
     config: dict = field(default_factory=dict)
+    process: int = 0          # which process of the run writes through this store
 
     @property
     def cells_path(self) -> Path:
-        return self.root / "cells.jsonl"
+        """This process's record file."""
+        return self.root / ("cells.jsonl" if self.process == 0 else f"cells.p{self.process}.jsonl")
+
+    def record_files(self) -> list[Path]:
+        """Every process's record file that exists: cells.jsonl, then cells.p1.jsonl, cells.p2.jsonl, ..."""
+        def number(p: Path) -> int:
+            tail = p.name[len("cells.p"):-len(".jsonl")]
+            return int(tail) if tail.isdigit() else -1
+        others = sorted((p for p in self.root.glob("cells.p*.jsonl") if number(p) > 0), key=number)
+        first = self.root / "cells.jsonl"
+        return ([first] if first.exists() else []) + others
 
     def open(self, config: dict) -> None:
         """Start or resume: a directory holding finished cells of a different config is refused (results
@@ -153,22 +196,24 @@ class ResultStore:
                 diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
                 raise SystemExit(f"{self.root} holds results of a different configuration (differs in: "
                                  f"{', '.join(diff)}); pass another --name, or delete the directory")
+        if self.process != 0:
+            return                                # process 0 writes the run's config
         tmp = p.with_suffix(".tmp")
         tmp.write_text(json.dumps(config, indent=1, sort_keys=True))
         os.replace(tmp, p)
 
     def finished(self) -> dict[str, dict]:
-        """Finished cells by id. A torn last line (the process was killed mid-write) is ignored."""
+        """Finished cells by id, from every process's file. A torn last line (the process was killed
+        mid-write) is ignored."""
         out: dict[str, dict] = {}
-        if not self.cells_path.exists():
-            return out
-        for line in self.cells_path.read_text().splitlines():
-            try:
-                rec = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            if isinstance(rec, dict) and "cell" in rec:
-                out.setdefault(rec["cell"], rec)   # first write wins: a cell is never counted twice
+        for path in self.record_files():
+            for line in path.read_text().splitlines():
+                try:
+                    rec = json.loads(line)
+                except json.JSONDecodeError:
+                    continue
+                if isinstance(rec, dict) and "cell" in rec:
+                    out.setdefault(rec["cell"], rec)   # first write wins: a cell is never counted twice
         return out
 
     def append(self, record: dict) -> None:

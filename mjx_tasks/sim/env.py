@@ -164,9 +164,10 @@ class LiberoEnv:
         # template's pose. So every world starts from its task's static geom poses (computed here).
         self._geom_xpos, self._geom_xmat = _static_geom_poses(m, self._body_pos, self._body_quat)
         d = mujoco.MjData(m)  # no forward: at qpos0 the objects overlap and would fill the contact buffer
+        # device: this process's first (MJX's default, jax.devices()[0], is process 0's in a multi-process run).
         self._template = mjx.put_data(m, d, impl="warp", naconmax=config.contacts_per_world * num_worlds,
                                       naccdmax=config.contacts_per_world * num_worlds,
-                                      njmax=config.constraints_per_world)
+                                      njmax=config.constraints_per_world, device=jax.local_devices()[0])
         # mjx.put_data leaves contact__geomcollisionid uninitialised (np.empty): the template is baked into
         # every jitted program as a constant, so garbage there made each process compile a different program
         # (no persistent-cache hits) for a field collision overwrites anyway.
@@ -359,7 +360,7 @@ def put_warp_model(m: mujoco.MjModel, config: EnvConfig) -> mjx.Model:
         m = copy.copy(m)
         for name, value in opt.items():
             setattr(m.opt, name, value)
-    mx = mjx.put_model(m, impl="warp", graph_mode=graph_mode)
+    mx = mjx.put_model(m, impl="warp", graph_mode=graph_mode, device=jax.local_devices()[0])   # this process's
     if config.broadphase is not None:
         from mujoco.mjx.third_party import mujoco_warp as mjw
 
