@@ -8,8 +8,11 @@
 
 Stage A trains the action head (+ projector) with V and L frozen (optimiser masks); stage B trains
 everything. Losses come from effvla_jax.policy.loss (L1, flow matching, FAST next-token). Masters are
-fp32, compute bf16 (fp32 on CPU by default); the batch is split over all local devices (jax.sharding,
-`--fsdp` also splits the large parameters); `--accum` micro-batches are summed per update.
+fp32, compute bf16 (fp32 on CPU by default); the batch is split over all devices (jax.sharding,
+`--fsdp` also splits the large parameters); `--accum` micro-batches are summed per update. Across hosts
+(`--coordinator HOST:PORT --num-processes N --process-id I`, one process per host; effvla_jax/multihost.py)
+the mesh holds every process's devices, each process feeds its rows of the global batch, and process 0
+writes the run directory: the same program, so the same updates as one process over as many devices.
 
 Run directory (--out): args.json, log.jsonl (one line per --log-every steps: loss, grad_norm, lr,
 step_time_s, samples_per_s, mfu, ...), ckpt/step_XXXXXXX/ (effvla_jax.checkpoint directories with the
@@ -28,6 +31,7 @@ import dataclasses
 import gc
 import json
 import math
+import os
 import shutil
 import sys
 import time
@@ -38,7 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from effvla_jax import checkpoint, optim, policy, scales
+from effvla_jax import checkpoint, multihost, optim, policy, scales
 from effvla_jax import train_step as TS
 from effvla_jax.train_data import ActionNorm, Batcher, obs_meta
 from mjx_tasks.assets import paths
@@ -47,13 +51,13 @@ PEAK_BF16_TFLOPS = {"H100": 989.4, "H200": 989.4, "H800": 989.4, "A100": 312.0, 
 
 
 def peak_flops(override: float | None) -> float | None:
-    """Dense bf16 peak of the local devices (all together), or None where unknown (CPU)."""
+    """Dense bf16 peak of all the run's devices (every process's), or None where unknown (CPU)."""
     if override:
-        return override * 1e12 * jax.local_device_count()
+        return override * 1e12 * jax.device_count()
     kind = jax.devices()[0].device_kind
     for k, v in PEAK_BF16_TFLOPS.items():
         if k in kind:
-            return v * 1e12 * jax.local_device_count()
+            return v * 1e12 * jax.device_count()
     return None
 
 
@@ -99,6 +103,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                    help="none: train on the env actions (eval sends the output as is); q99: normalise "
                         "dims 0-5 by the corpus' 1st/99th percentiles (eval must unnormalise: meta obs.action_norm)")
     p.add_argument("--fsdp", action="store_true", help="shard params / moments over devices (large scales)")
+    p.add_argument("--fsdp-min-size", type=int, default=1 << 18, help=argparse.SUPPRESS)  # tests: shard small leaves
     p.add_argument("--scan-layers", action="store_true", help="LM layers as one lax.scan (faster compile at l/l/l)")
     p.add_argument("--attn-impl", default=None, help="xla (default) or cudnn (fused GPU attention)")
     p.add_argument("--ckpt-every", type=int, default=1000)
@@ -117,15 +122,20 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--verbose", action="store_true", help="also Warp's kernel-module load messages (expert: data)")
     p.add_argument("--stop-at", type=int, default=None, help=argparse.SUPPRESS)   # tests: die after this step
+    multihost.add_flags(p)
     a = p.parse_args(argv)
 
     def bad(msg: str):
         raise SystemExit(f"train.py: {msg}")
     if a.batch < 1 or a.accum < 1 or a.batch % a.accum:
         bad(f"--batch {a.batch} must be a positive multiple of --accum {a.accum}")
-    n = jax.local_device_count()
+    multihost.setup(a, "train.py")      # before the device count below touches the backend
+    n = jax.device_count()
     if (a.batch // a.accum) % n:
-        bad(f"micro-batch {a.batch // a.accum} must be divisible by the {n} local devices")
+        where = "local devices" if jax.process_count() == 1 else f"devices of the {jax.process_count()} processes"
+        bad(f"micro-batch {a.batch // a.accum} must be divisible by the {n} {where}")
+    if a.eval_every and jax.process_count() > 1:
+        bad("--eval-every runs in one process; evaluate the run's checkpoints with eval.py (across processes too)")
     for flag, v, lo in (("--steps", a.steps, 1), ("--ckpt-every", a.ckpt_every, 1), ("--log-every", a.log_every, 1),
                         ("--keep", a.keep, 1), ("--demo-episodes", a.demo_episodes, 1),
                         ("--demo-image-every", a.demo_image_every, 1), ("--demo-resolution", a.demo_resolution, 8),
@@ -183,9 +193,9 @@ def load_demos(spec: str | None, a: argparse.Namespace):
         t0 = time.perf_counter()
         sources.append(demos.generate_in_memory(
             jobs, episodes=a.demo_episodes, image_every=a.demo_image_every, resolution=a.demo_resolution,
-            max_steps=a.demo_max_steps, seed=a.seed, keep_failed=a.demo_keep_failed, show_progress=not a.quiet))
-        print(f"[train] expert demos of {expert} generated in memory in {time.perf_counter() - t0:.0f} s",
-              file=sys.stderr)
+            max_steps=a.demo_max_steps, seed=a.seed, keep_failed=a.demo_keep_failed,
+            show_progress=not a.quiet and multihost.is_primary()))
+        say(f"[train] expert demos of {expert} generated in memory in {time.perf_counter() - t0:.0f} s")
     try:
         return demo_format.DemoSet(sources)
     except demo_format.DemoError as e:
@@ -218,15 +228,33 @@ class Run:
         return p
 
     def save(self, step: int, params, cfg, meta: dict, opt_state, keep: int) -> Path:
+        """Every process calls it at the same step (the gather of sharded leaves is collective); process 0
+        writes, and all leave together."""
         name = f"step_{step:07d}"
-        path = checkpoint.save(self.ckpt / name, params, cfg, meta, extra={"opt_state": opt_state})
-        tmp = self.ckpt / "LATEST.tmp"
-        tmp.write_text(name)
-        tmp.replace(self.ckpt / "LATEST")
-        olds = sorted(p for p in self.ckpt.glob("step_*") if p.is_dir() and p.name != name)
-        for p in olds[:max(0, len(olds) - (keep - 1))]:
-            shutil.rmtree(p, ignore_errors=True)
-        return path
+        params, opt_state = multihost.to_host(params), multihost.to_host(opt_state)
+        if multihost.is_primary():
+            checkpoint.save(self.ckpt / name, params, cfg, meta, extra={"opt_state": opt_state})
+            tmp = self.ckpt / "LATEST.tmp"
+            tmp.write_text(name)
+            tmp.replace(self.ckpt / "LATEST")
+            olds = sorted(p for p in self.ckpt.glob("step_*") if p.is_dir() and p.name != name)
+            for p in olds[:max(0, len(olds) - (keep - 1))]:
+                shutil.rmtree(p, ignore_errors=True)
+        multihost.barrier(f"train: checkpoint {name} written")
+        return (self.ckpt / name).absolute()
+
+    def save_final(self, params, cfg, meta: dict) -> Path:
+        params = multihost.to_host(params)
+        if multihost.is_primary():
+            checkpoint.save(self.out / "final", params, cfg, meta)
+        multihost.barrier("train: final checkpoint written")
+        return (self.out / "final").absolute()
+
+
+def say(msg: str) -> None:
+    """A message on stderr, from process 0 only (the others would repeat it)."""
+    if multihost.is_primary():
+        print(msg, file=sys.stderr)
 
 
 def log_line(f, rec: dict) -> None:
@@ -251,7 +279,7 @@ def train(a: argparse.Namespace) -> dict:
         params, cfg, meta0 = checkpoint.load(last)
         for k, v in meta0["train"].items():       # the run's own settings win over the command line
             if getattr(a, k) != v:
-                print(f"[train] --resume: using the run's {k}={v!r}", file=sys.stderr)
+                say(f"[train] --resume: using the run's {k}={v!r}")
                 setattr(a, k, v)
         data = load_demos(a.data, a)
         norm = ActionNorm.from_meta(meta0["obs"]["action_norm"])
@@ -282,15 +310,19 @@ def train(a: argparse.Namespace) -> dict:
                                 warmup_steps=min(warmup, total), total_steps=max(total, 1),
                                 min_lr_ratio=a.min_lr_ratio)
     aug = TS.AugmentConfig(enabled=not a.no_augment)
-    batcher = Batcher(data, cfg, norm, a.batch, a.seed)
-    mesh = TS.make_mesh()
+    mesh = TS.make_mesh()                        # every process's devices
+    rows = multihost.local_rows(TS.batch_sharding(mesh), a.batch)
+    batcher = Batcher(data, cfg, norm, a.batch, a.seed, rows=rows)   # this process's rows of each global batch
     b0 = batcher.get(start_step)
     opt_state = optim.init(params, mask)
     if a.resume:
         opt_state = checkpoint.load_extra(last, "opt_state", opt_state)
-    shard = TS.shardings(mesh, params, opt_state, b0, fsdp=a.fsdp)
+    shard = TS.shardings(mesh, params, opt_state, b0, fsdp=a.fsdp, fsdp_min_size=a.fsdp_min_size)
     params = jax.device_put(params, shard[0])
     opt_state = jax.device_put(opt_state, shard[1])
+
+    def put(batch: dict) -> dict:
+        return TS.put_batch(batch, shard[2], a.batch)
 
     def build(total_steps: int):
         oc = TS.replace_total_steps(opt_cfg, total_steps)
@@ -301,9 +333,12 @@ def train(a: argparse.Namespace) -> dict:
     n_train = sum(policy.count_params(params[k]) for k in params if mask[k])
     flops = flops_per_step(cfg, opt_cfg, mask, aug, a, params, opt_state, b0)
     peak = peak_flops(a.peak_tflops)
-    args_rec = {**vars(a), "total_steps": total, "warmup_steps": opt_cfg.warmup_steps}
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "args.json").write_text(json.dumps(args_rec, indent=1))
+    args_rec = {**vars(a), "total_steps": total, "warmup_steps": opt_cfg.warmup_steps,
+                "processes": jax.process_count()}
+    primary = multihost.is_primary()            # process 0 writes the run directory and talks
+    if primary:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "args.json").write_text(json.dumps(args_rec, indent=1))
     meta_base = {"train": {k: getattr(a, k) for k in ("substrate", "scale", "stage", "batch", "accum", "seed",
                                                       "lr", "data", "init", "minutes", "min_lr_ratio",
                                                       "weight_decay", "clip", "no_augment", "action_norm",
@@ -311,19 +346,21 @@ def train(a: argparse.Namespace) -> dict:
                                                       "demo_max_steps", "demo_keep_failed")},
                  "obs": obs_meta(cfg, norm, data.cameras[:cfg.num_images], data.image_size),
                  "demo_counts": data.counts, "warmup_steps": opt_cfg.warmup_steps, "command": a.command}
-    print(f"[train] {a.substrate} {cfg.scale} stage {a.stage}: {n_params / 1e6:.1f}M params "
-          f"({n_train / 1e6:.1f}M trainable), {len(data)} frames, batch {a.batch} x accum {a.accum} "
-          f"on {jax.local_device_count()} {jax.devices()[0].device_kind}, steps {start_step}->{total}",
-          file=sys.stderr)
+    procs = f" in {jax.process_count()} processes" if jax.process_count() > 1 else ""
+    if primary:
+        print(f"[train] {a.substrate} {cfg.scale} stage {a.stage}: {n_params / 1e6:.1f}M params "
+              f"({n_train / 1e6:.1f}M trainable), {len(data)} frames, batch {a.batch} x accum {a.accum} "
+              f"on {jax.device_count()} {jax.devices()[0].device_kind}{procs}, steps {start_step}->{total}",
+              file=sys.stderr)
 
     rr = None
-    if a.rerun:
+    if a.rerun and primary:
         import rerun as rr
         rr.init("effvla_train", spawn=False)
         rr.save(a.rerun)
     from mjx_tasks.assets.progress import Progress
 
-    bar = None if a.quiet else Progress(total - start_step, desc="train", unit="step")
+    bar = None if a.quiet or not primary else Progress(total - start_step, desc="train", unit="step")
     t_start = time.perf_counter()
     spent = float(meta0.get("train_seconds", 0.0))          # training time of earlier invocations
     deadline = t_start + a.minutes * 60 - spent if a.minutes else None
@@ -336,22 +373,22 @@ def train(a: argparse.Namespace) -> dict:
     # Calibrate on steps calib_at, calib_at + 1, both still inside warm-up (warmup >= 10 with --minutes).
     calib_at = max(1, min(opt_cfg.warmup_steps - 2, 8)) if (a.minutes and not a.resume) else None
     first_step_s = 0.0
-    logf = open(out / "log.jsonl", "a")
+    logf = open(out / "log.jsonl", "a") if primary else open(os.devnull, "w")
     step, t_last, n_last, last_m = start_step, time.perf_counter(), 0, {}
     batch = b0
     try:
         while step < total:
-            if deadline and time.perf_counter() > deadline:
-                print(f"\n[train] --minutes budget reached at step {step}", file=sys.stderr)
+            over_budget, pause_now = clock_stops(deadline, pause_at)
+            if over_budget:
+                say(f"\n[train] --minutes budget reached at step {step}")
                 break
-            if pause_at and time.perf_counter() > pause_at:
+            if pause_now:
                 run.save(step, params, cfg, {**meta_base, "step": step, "total_steps": total,
                                              "train_seconds": seconds()}, opt_state, a.keep)
-                print(f"\n[train] --session-minutes {a.session_minutes}: checkpoint at step {step}; "
-                      f"continue with --resume", file=sys.stderr)
+                say(f"\n[train] --session-minutes {a.session_minutes}: checkpoint at step {step}; "
+                    f"continue with --resume")
                 return {"paused_at": step, "total_steps": total}
-            dev_batch = jax.device_put(batch, shard[2])
-            params, opt_state, m = step_fn(params, opt_state, dev_batch, jnp.int32(step))
+            params, opt_state, m = step_fn(params, opt_state, put(batch), jnp.int32(step))
             step += 1
             n_last += 1
             if step < total:
@@ -365,8 +402,7 @@ def train(a: argparse.Namespace) -> dict:
                 jax.block_until_ready(params)
                 t0 = time.perf_counter()
                 for _ in range(2):
-                    params, opt_state, m = step_fn(params, opt_state, jax.device_put(batch, shard[2]),
-                                                   jnp.int32(step))
+                    params, opt_state, m = step_fn(params, opt_state, put(batch), jnp.int32(step))
                     step += 1
                     batch = batcher.get(step)
                 jax.block_until_ready(params)
@@ -375,13 +411,14 @@ def train(a: argparse.Namespace) -> dict:
                 total = max(step + 1, step + int(left / dt * 0.97))
                 if a.steps is not None:
                     total = min(total, a.steps)
+                total = int(multihost.agree(total))   # process 0's clock decides for all
                 opt_cfg, step_fn = build(total)
                 calib_at = None
-                print(f"\n[train] {dt * 1e3:.0f} ms/step: {total} steps fit --minutes {a.minutes}", file=sys.stderr)
+                say(f"\n[train] {dt * 1e3:.0f} ms/step: {total} steps fit --minutes {a.minutes}")
                 if bar:
                     bar.total = total - start_step
             if a.stop_at is not None and step >= a.stop_at:
-                print(f"[train] --stop-at {a.stop_at}: exiting without a final checkpoint", file=sys.stderr)
+                say(f"[train] --stop-at {a.stop_at}: exiting without a final checkpoint")
                 return {"stopped_at": step}
             if step % a.log_every == 0 or step == total:
                 mv = _to_float(m)
@@ -416,11 +453,12 @@ def train(a: argparse.Namespace) -> dict:
     meta = {**meta_base, "step": step, "total_steps": total, "train_seconds": seconds(),
             "train_minutes": seconds() / 60.0}
     run.save(step, params, cfg, meta, opt_state, a.keep)
-    final = checkpoint.save(out / "final", params, cfg, meta)
-    if a.record:
+    final = run.save_final(params, cfg, meta)
+    if a.record and primary:
         paths.append_jsonl(a.record, throughput_record(a, cfg, out / "log.jsonl", start_step, meta, n_params))
-    print(f"[train] done: step {step}, loss {last_m.get('loss')}; checkpoint {final}\n"
-          f"        evaluate: python eval.py --policy ckpt:{final} --suite <suite>", file=sys.stderr)
+    if primary:
+        print(f"[train] done: step {step}, loss {last_m.get('loss')}; checkpoint {final}\n"
+              f"        evaluate: python eval.py --policy ckpt:{final} --suite <suite>", file=sys.stderr)
     return {"step": step, "final": str(final), "last": last_m}
 
 
@@ -442,8 +480,20 @@ def throughput_record(a: argparse.Namespace, cfg, log_path: Path, start_step: in
             "steps": meta["step"], "train_minutes": meta["train_minutes"],
             "final_loss": lines[-1]["loss"] if lines else None, "params_m": n_params / 1e6,
             "compute_dtype": cfg.compute_dtype, "device": jax.devices()[0].device_kind,
-            "devices": jax.local_device_count(), "date": time.strftime("%Y-%m-%d"),
+            "devices": jax.device_count(), "processes": jax.process_count(), "date": time.strftime("%Y-%m-%d"),
             "git_commit": paths.git_commit(), "command": a.command}
+
+
+def clock_stops(deadline: float | None, pause_at: float | None) -> tuple[bool, bool]:
+    """(--minutes budget spent, --session-minutes reached) now; across processes, process 0's clock
+    decides for all (so every process stops at the same step)."""
+    if deadline is None and pause_at is None:
+        return False, False
+    now = time.perf_counter()
+    flags = (deadline is not None and now > deadline, pause_at is not None and now > pause_at)
+    if jax.process_count() > 1:
+        flags = tuple(bool(x) for x in multihost.agree(np.asarray(flags)))
+    return flags
 
 
 def quick_eval(a: argparse.Namespace, run: Run, step: int, params, cfg, meta: dict) -> dict:

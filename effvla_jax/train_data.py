@@ -139,8 +139,9 @@ class Batcher:
     """Deterministic batches for policy.loss with a background prefetch thread."""
 
     def __init__(self, data: Frames, cfg: policy.PolicyConfig, norm: ActionNorm, batch: int, seed: int,
-                 prefetch: int = 2):
+                 prefetch: int = 2, rows: slice | None = None):
         self.data, self.cfg, self.norm, self.batch, self.seed = data, cfg, norm, batch, seed
+        self.rows = slice(None) if rows is None else rows   # this process's rows of each global batch
         self.tokens, self.token_mask = encode_instructions(cfg, data.instructions)
         self.prefetch = prefetch
         self._cache: dict[int, dict] = {}
@@ -148,7 +149,7 @@ class Batcher:
         self._thread: threading.Thread | None = None
 
     def make(self, step: int) -> dict[str, np.ndarray]:
-        idx = batch_frames(len(self.data), self.batch, step, self.seed)
+        idx = batch_frames(len(self.data), self.batch, step, self.seed)[self.rows]
         s = self.data.get(idx, self.cfg.chunk)
         n_img = self.cfg.num_images
         if s["images"].shape[1] < n_img:

@@ -8,8 +8,9 @@ Pure JAX, no simulator imports. Pieces:
 - `make_train_step(...)`: jitted (params, opt_state, batch, step) -> (params, opt_state, metrics);
   the batch [accum * micro, ...] is split into `accum` micro-batches scanned with summed fp32 grads.
   The per-step RNG is fold_in(seed key, step), so a resumed run draws the same noise / crops.
-- `data_sharding(...)`: the batch split over a 1-D 'data' mesh of the local devices, params replicated,
-  or (fsdp) each large leaf split along its first divisible axis; XLA inserts the collectives.
+- `shardings(...)`: the batch split over a 1-D 'data' mesh of all devices (every process's, in a
+  multi-process run), params replicated, or (fsdp) each large leaf split along its first divisible axis;
+  XLA inserts the collectives. `put_batch`: each process's rows of the global batch onto that mesh.
 Masters stay in cfg.param_dtype (fp32); policy.loss casts to cfg.compute_dtype (bf16) on entry.
 """
 
@@ -27,7 +28,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from effvla_jax import optim, policy
 
 __all__ = ["AugmentConfig", "stage_mask", "augment", "make_train_step", "make_mesh", "shardings",
-           "split_trainable", "step_key", "step_flops"]
+           "batch_sharding", "put_batch", "split_trainable", "step_key", "step_flops"]
 
 TOP = ("vision", "projector", "language", "head")
 
@@ -118,6 +119,19 @@ def make_mesh(devices: list | None = None) -> Mesh:
     return Mesh(devs.reshape(-1), ("data",))
 
 
+def batch_sharding(mesh: Mesh) -> NamedSharding:
+    """A batch leaf's sharding: its leading (example) axis split over the 'data' axis."""
+    return NamedSharding(mesh, P("data"))
+
+
+def put_batch(local: Any, shardings: Any, global_batch: int) -> Any:
+    """The global batch on the mesh from this process's rows of it (all rows for a single process)."""
+    if jax.process_count() == 1:
+        return jax.device_put(local, shardings)
+    return jax.tree.map(lambda x, sh: jax.make_array_from_process_local_data(
+        sh, np.asarray(x), (global_batch,) + np.shape(x)[1:]), local, shardings)
+
+
 def _fsdp_spec(x: Any, n: int, min_size: int) -> P:
     shape = np.shape(x)
     if n > 1 and int(np.prod(shape)) >= min_size:
@@ -136,7 +150,7 @@ def shardings(mesh: Mesh, params: Any, opt_state: Any, batch: Any, fsdp: bool = 
     ps = lambda x: NamedSharding(mesh, _fsdp_spec(x, n, fsdp_min_size) if fsdp else P())  # noqa: E731
     p_sh = jax.tree.map(ps, params)
     o_sh = optim.OptState(NamedSharding(mesh, P()), jax.tree.map(ps, opt_state.mu), jax.tree.map(ps, opt_state.nu))
-    b_sh = jax.tree.map(lambda x: NamedSharding(mesh, P("data")), batch)
+    b_sh = jax.tree.map(lambda x: batch_sharding(mesh), batch)
     return p_sh, o_sh, b_sh
 
 
