@@ -19,6 +19,8 @@ per finished cell; re-running the same command resumes and skips finished cells)
 and per axis, pooled, binomial SE), table_*.csv, table_axis.png, summary.json, videos/.
 On a CPU-only machine the defaults shrink to a smoke run (libero_spatial tasks 0,1 x 1 full episode,
 2 worlds); pass grid flags to change it.
+Across hosts: the same command on each with --coordinator HOST0:PORT --num-processes N --process-id I
+(docs/multihost.md): each process runs a share of the unfinished cells on its local devices.
 """
 from __future__ import annotations
 

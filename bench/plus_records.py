@@ -18,19 +18,19 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from mjx_tasks.eval import tables  # noqa: E402
+from mjx_tasks.eval import grid, tables  # noqa: E402
 
 
 def load_cells(run_dirs: list[Path]) -> list[dict]:
+    """The finished cells of each run directory (every process's record file of a multi-process run)."""
     cells = []
     for d in run_dirs:
-        path = d / "cells.jsonl"
-        if not path.exists():
-            raise FileNotFoundError(f"{path} not found: is {d} a runs/<name> directory of eval.py?")
+        store = grid.ResultStore(d)
+        if not store.record_files():
+            raise FileNotFoundError(f"{d / 'cells.jsonl'} not found: is {d} a runs/<name> directory of eval.py?")
         config = json.loads((d / "config.json").read_text()) if (d / "config.json").exists() else {}
-        for line in path.read_text().splitlines():
-            if line.strip():
-                cells.append({**json.loads(line), "command": config.get("command")})
+        for rec in store.finished().values():
+            cells.append({**rec, "command": config.get("command")})
     return cells
 
 

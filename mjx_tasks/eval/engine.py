@@ -7,6 +7,9 @@ are merged world by world. So all batches of a scene share one perturbation stru
 cells of different axes share a batch. A cell's key is the seed folded with a hash of its id, and
 perturbations.cells folds in each world's (suite task, episode): a cell draws the same perturbations in
 any batch.
+
+Across processes (EngineConfig.process_id / num_processes, eval.py --num-processes): each process plans and
+runs only its share of the unfinished cells (grid.share) and appends to its own record file.
 """
 from __future__ import annotations
 
