@@ -337,6 +337,10 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
                      "max_steps": g["max_steps"], "modes": g["modes"], "replan": a.replan,
                      "obs_format": fmt.name if fmt else None, "render_size": a.render_size or (fmt.size if fmt else 128),
                      "max_worlds": g["max_worlds"], "devices": a.devices}
+    try:
+        multihost.check_same("grid flags", json.dumps(result_config, sort_keys=True, default=str))
+    except ValueError as e:
+        raise SystemExit(f"eval.py: {e}") from None
     config = {"result_config": result_config, "command": "python eval.py " + " ".join(argv),
               "git_commit": git_commit(), "device": _device_name(), "date": datetime.date.today().isoformat(),
               "processes": n_proc}

@@ -136,6 +136,12 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         bad(f"micro-batch {a.batch // a.accum} must be divisible by the {n} {where}")
     if a.eval_every and jax.process_count() > 1:
         bad("--eval-every runs in one process; evaluate the run's checkpoints with eval.py (across processes too)")
+    try:
+        own = ("coordinator", "num_processes", "process_id")
+        multihost.check_same("training flags", json.dumps({k: v for k, v in vars(a).items() if k not in own},
+                                                          sort_keys=True, default=str))
+    except ValueError as e:
+        bad(str(e))
     for flag, v, lo in (("--steps", a.steps, 1), ("--ckpt-every", a.ckpt_every, 1), ("--log-every", a.log_every, 1),
                         ("--keep", a.keep, 1), ("--demo-episodes", a.demo_episodes, 1),
                         ("--demo-image-every", a.demo_image_every, 1), ("--demo-resolution", a.demo_resolution, 8),

@@ -2,21 +2,22 @@
 
     python eval.py  ... --coordinator HOST0:PORT --num-processes N --process-id I      # on every host, I = 0..N-1
     python train.py ... --coordinator HOST0:PORT --num-processes N --process-id I
-    srun python eval.py ... --coordinator auto                                          # JAX's cluster detection
+    JAX_LOCAL_DEVICE_IDS=0,1,2,3,4,5,6,7 srun --ntasks-per-node=1 python eval.py ... --coordinator auto
 
 The flags are `jax.distributed.initialize(coordinator_address, num_processes, process_id)`; one left out is
 left to JAX: the coordinator from $JAX_COORDINATOR_ADDRESS, the rest from its cluster detection (SLURM,
 Open MPI, Kubernetes, Cloud TPU). With none of them and no $JAX_COORDINATOR_ADDRESS the run is the usual
-single process. `--coordinator auto` asks JAX for everything (under SLURM / Open MPI it then starts one
-process per local rank and gives each one GPU; both layouts work, since work is split over processes).
+single process. `--coordinator auto` asks JAX for everything (under SLURM / Open MPI JAX then limits each
+process to the GPU of its local rank unless $JAX_LOCAL_DEVICE_IDS lists them; docs/multihost.md).
 
 Pure JAX (no simulator): helpers both scripts use after `setup`: `is_primary`, `barrier`, `agree`,
-`allgather`, `to_host`, `local_rows`.
+`allgather`, `check_same`, `to_host`, `local_rows`.
 """
 from __future__ import annotations
 
 import argparse
 import os
+import zlib
 from dataclasses import dataclass
 from typing import Any, Mapping
 
@@ -90,7 +91,10 @@ def initialize(spec: Spec | None) -> None:
     try:
         jax.distributed.initialize(spec.coordinator, spec.num_processes, spec.process_id)
     except (ValueError, RuntimeError, TypeError) as e:
-        raise ValueError(f"jax.distributed.initialize failed: {str(e).splitlines()[0] if str(e) else e!r}") from None
+        msg = (str(e).splitlines() or [repr(e)])[0].strip("'\" .")
+        hint = "; no cluster JAX knows gave them: pass --num-processes N --process-id I" \
+            if spec.num_processes is None and "must be defined" in msg else ""
+        raise ValueError(f"jax.distributed.initialize failed: {msg}{hint}") from None
 
 
 def setup(args: argparse.Namespace, prog: str) -> None:
@@ -133,6 +137,19 @@ def allgather(x: np.ndarray) -> np.ndarray:
     from jax.experimental import multihost_utils
 
     return np.asarray(multihost_utils.process_allgather(x, tiled=False))
+
+
+def check_same(what: str, value: str) -> None:
+    """ValueError (one line, on every process) unless all processes passed the same `value`: processes
+    started with different commands would split different work, or run mismatched collectives."""
+    if jax.process_count() == 1:
+        return
+    mine = np.asarray([zlib.crc32(value.encode()) & 0x7FFFFFFF], np.int32)
+    seen = allgather(mine)[:, 0]
+    odd = [i for i, h in enumerate(seen) if h != seen[0]]
+    if odd:
+        raise ValueError(f"process(es) {odd} were given other {what} than process 0; start every process with "
+                         "the same command (only --process-id differs)")
 
 
 def to_host(tree: Any) -> Any:

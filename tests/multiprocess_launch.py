@@ -31,13 +31,22 @@ def launch(script: str, argv: list[str], n: int, devices: int = 1, timeout: floa
     """Run `python script argv` as `n` processes (n == 1: a plain single process, no distributed flags),
     each with `devices` CPU devices; returns their outputs (stdout + stderr) in process order, and fails
     with every process's tail if one exits non-zero."""
-    port = free_port()
+    results = run_processes(script, [argv] * n, devices, timeout)
+    bad = [i for i, (rc, _) in enumerate(results) if rc != 0]
+    assert not bad, "\n".join(f"--- process {i} (rc {results[i][0]}):\n{_tail(results[i][1])}" for i in bad)
+    return [out for _, out in results]
+
+
+def run_processes(script: str, argvs: list[list[str]], devices: int = 1, timeout: float = 600) -> list[tuple[int, str]]:
+    """(exit code, output) of each process; process i runs `python script argvs[i]` plus its distributed
+    flags (none for a single process). Once one fails, or at the timeout, the rest are killed."""
+    n, port = len(argvs), free_port()
     logs = [tempfile.TemporaryFile(mode="w+") for _ in range(n)]
     procs = []
     for i in range(n):
         flags = [] if n == 1 else ["--coordinator", f"localhost:{port}", "--num-processes", str(n),
                                    "--process-id", str(i)]
-        procs.append(subprocess.Popen([sys.executable, str(ROOT / script), *argv, *flags], cwd=ROOT,
+        procs.append(subprocess.Popen([sys.executable, str(ROOT / script), *argvs[i], *flags], cwd=ROOT,
                                       env=_env(devices), stdout=logs[i], stderr=subprocess.STDOUT))
     deadline = time.monotonic() + timeout
     try:
@@ -55,9 +64,7 @@ def launch(script: str, argv: list[str], n: int, devices: int = 1, timeout: floa
         f.seek(0)
         outs.append(f.read())
         f.close()
-    bad = [i for i, p in enumerate(procs) if p.returncode != 0]
-    assert not bad, "\n".join(f"--- process {i} (rc {procs[i].returncode}):\n{_tail(outs[i])}" for i in bad)
-    return outs
+    return [(p.returncode, out) for p, out in zip(procs, outs)]
 
 
 def _tail(text: str, lines: int = 40) -> str:

@@ -15,7 +15,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import eval as eval_cli  # noqa: E402
 from mjx_tasks.eval import grid  # noqa: E402
-from multiprocess_launch import launch  # noqa: E402
+from effvla_jax import multihost  # noqa: E402
+from multiprocess_launch import launch, run_processes  # noqa: E402
 
 GRID = ["--suites", "libero_spatial", "--tasks", "0,1", "--axes", "none,init", "--levels", "1,2", "--episodes", "1",
         "--max-steps", "8", "--max-worlds", "4", "--policy", "expert", "--quiet"]
@@ -143,3 +144,23 @@ def test_bad_process_flags_are_one_line(script, argv, match, monkeypatch, tmp_pa
         fn(argv + extra)
     msg = str(e.value.code)
     assert "\n" not in msg and msg.startswith(script + ":") and match in msg, msg
+
+
+def test_processes_given_different_grids_stop_at_once(tmp_path):
+    """A process started with another grid is named, on every process, before any scene is built."""
+    argv = GRID + ["--runs-dir", str(tmp_path), "--name", "mixed"]
+    results = run_processes("eval.py", [argv, argv + ["--seed", "5"]], timeout=300)
+    for rc, out in results:
+        assert rc == 1 and "eval.py: process(es) [1] were given other grid flags than process 0" in out, out[-2000:]
+    assert not (tmp_path / "mixed" / "cells.jsonl").exists()
+
+
+def test_resolve_maps_flags_and_environment():
+    env = {"JAX_COORDINATOR_ADDRESS": "10.0.0.1:1234"}
+    assert multihost.resolve(None, None, None, {}) is None                      # the usual single process
+    assert multihost.resolve(None, 1, 0, {}) is None
+    assert multihost.resolve("h:1", 2, 1, {}) == multihost.Spec("h:1", 2, 1)
+    assert multihost.resolve(None, 2, 1, env) == multihost.Spec(None, 2, 1)     # JAX reads the address
+    assert multihost.resolve(None, None, None, env) == multihost.Spec(None, None, None)
+    assert multihost.resolve("h:1", None, None, {}) == multihost.Spec("h:1", None, None)  # count, id: the cluster's
+    assert multihost.resolve("auto", None, None, {}) == multihost.Spec(None, None, None)
