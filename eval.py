@@ -19,6 +19,8 @@ per finished cell; re-running the same command resumes and skips finished cells)
 and per axis, pooled, binomial SE), table_*.csv, table_axis.png, summary.json, videos/.
 On a CPU-only machine the defaults shrink to a smoke run (libero_spatial tasks 0,1 x 1 full episode,
 2 worlds); pass grid flags to change it.
+Across hosts: the same command on each with --coordinator HOST0:PORT --num-processes N --process-id I
+(docs/multihost.md): each process runs a share of the unfinished cells on its local devices.
 """
 from __future__ import annotations
 
@@ -107,6 +109,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                         "worker thread while the current one runs; same results)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.add_argument("--verbose", action="store_true", help="also Warp's kernel-module load messages")
+    from effvla_jax import multihost
+
+    multihost.add_flags(p)   # --coordinator, --num-processes, --process-id: the cells split over processes
     return p.parse_args(argv)
 
 
@@ -289,6 +294,9 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
         import mjx_tasks
 
         mjx_tasks.set_warp_logging(True)
+    from effvla_jax import multihost
+
+    multihost.setup(a, "eval.py")   # before anything touches a JAX backend
     if a.protocol == "libero-plus":
         return reference_protocol(a, argv, runtimes)
     t_start = time.perf_counter()
@@ -311,27 +319,34 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
     from mjx_tasks.eval import bench_records, engine, grid, tables
 
     name = a.name or default_run_name(g, a.policy, a.seed)
-    store = grid.ResultStore(Path(a.runs_dir) / name)
+    proc, n_proc = _process()
+    store = grid.ResultStore(Path(a.runs_dir) / name, process=proc)
     result_config = {"cells": [grid.cell_dict(c) for c in g["cells"]], "policy": a.policy, "seed": a.seed,
                      "max_steps": g["max_steps"], "modes": g["modes"], "replan": a.replan,
                      "obs_format": fmt.name if fmt else None, "render_size": a.render_size or (fmt.size if fmt else 128),
                      "max_worlds": g["max_worlds"], "devices": a.devices}
+    try:
+        multihost.check_same("grid flags", json.dumps(result_config, sort_keys=True, default=str))
+    except ValueError as e:
+        raise SystemExit(f"eval.py: {e}") from None
     config = {"result_config": result_config, "command": "python eval.py " + " ".join(argv),
-              "git_commit": git_commit(), "device": _device_name(), "date": datetime.date.today().isoformat()}
+              "git_commit": git_commit(), "device": _device_name(), "date": datetime.date.today().isoformat(),
+              "processes": n_proc}
     store.open(config)
     rr = None
     if a.rerun:
         from mjx_tasks.eval import rerun_log
 
-        rr = rerun_log.open_recording(Path(a.rerun))
+        rr = rerun_log.open_recording(_process_path(Path(a.rerun), proc))
     cfg = engine.EngineConfig(cells=g["cells"], seed=a.seed, max_steps=g["max_steps"], max_worlds=g["max_worlds"],
                               devices=a.devices, render_size=result_config["render_size"], modes=g["modes"],
                               record=max(a.video, 1 if a.rerun else 0),
                               video_dir=store.root / "videos" if a.video else None, rerun=rr,
                               show_progress=not a.quiet, time_budget=a.time_budget,
-                              prefetch=not a.no_prefetch)
+                              prefetch=not a.no_prefetch, process_id=proc, num_processes=n_proc)
     extra = {"policy": a.policy, "seed": a.seed, "config_hash": grid.config_hash(result_config),
-             "device": config["device"], "git_commit": config["git_commit"], "date": config["date"]}
+             "device": config["device"], "git_commit": config["git_commit"], "date": config["date"],
+             "process": proc, "processes": n_proc}
     try:
         out = engine.run(cfg, factory, store, extra, runtimes)
     except KeyboardInterrupt:
@@ -340,7 +355,11 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
                          "to resume") from None
     if rr is not None:
         rr.flush()
-    records, stats = out["records"], out["stats"]
+    records, stats = gather_processes(store, g["cells"], out)
+    if proc != 0:   # process 0 writes the tables and the summary of the whole grid
+        print(f"[eval] process {proc} of {n_proc}: {run_line(out['stats'], len(out['records']))}; "
+              f"cells in {store.cells_path}", file=sys.stderr)
+        return {"run_dir": str(store.root), "process": proc, "processes": n_proc, **out["stats"]}
     paths = tables.write(records, store.root, grid.PLUS_AXES)
     ts = tables.per_suite(records, grid.PLUS_AXES)
     pooled = ts.cells[(tables.TOTAL, tables.TOTAL)]
@@ -362,8 +381,9 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
     _write_json(store.root / "summary.json", summary)
     if a.out:
         _write_json(Path(a.out), summary)
+    over = f" over {n_proc} processes" if n_proc > 1 else ""
     print(f"{pooled.successes}/{pooled.episodes} = {100 * pooled.rate:.1f} ± {100 * pooled.se:.1f} %  "
-          f"({run_line(stats, len(records))}); results in {store.root}")
+          f"({run_line(stats, len(records))}{over}); results in {store.root}")
     if a.record:
         bench_records.append_records(Path(a.record), records, summary, g["max_steps"])
     if a.bench_record:
@@ -378,9 +398,14 @@ def reference_protocol(a: argparse.Namespace, argv: list[str], runtimes: dict | 
     from mjx_tasks.eval import bench_records, engine, grid, reference_run
     from perturbations.reference import load_table, scoring
 
+    import jax
+
     t_start = time.perf_counter()
     gpu = _on_gpu()
     try:
+        if jax.process_count() > 1:
+            raise ValueError("--protocol libero-plus runs in one process (its chunks are not split across "
+                             "processes yet); drop --num-processes")
         if a.episodes is not None or a.episodes_per_cell is not None or a.tasks is not None or a.levels != "1-5":
             raise ValueError("--protocol libero-plus runs each reference task once: --episodes, --episodes-per-cell, "
                              "--tasks and --levels belong to --protocol bands")
@@ -437,6 +462,51 @@ def reference_protocol(a: argparse.Namespace, argv: list[str], runtimes: dict | 
     if a.bench_record:
         bench_records.append_reference(Path(a.bench_record), summary)
     return summary
+
+
+def _process() -> tuple[int, int]:
+    """(this process's index, process count) of the jax.distributed run; (0, 1) for a single process."""
+    import jax
+
+    return jax.process_index(), jax.process_count()
+
+
+def _process_path(path: Path, proc: int) -> Path:
+    """A file every process writes for itself: process 0 the path as given, process I > 0 NAME.p{I}.EXT."""
+    return path if proc == 0 else path.with_name(f"{path.stem}.p{proc}{path.suffix}")
+
+
+# Engine stats summed over processes, except those where the processes run side by side (the longest).
+_SUMMED_STATS = ("batches_run", "batches_total", "env_steps", "sim_steps")
+_TIMED_STATS = ("compile_s", "compile_overlapped_s", "rollout_s", "wall_s")
+
+
+def gather_processes(store, cells: list, out: dict) -> tuple[list[dict], dict]:
+    """The whole run's records (grid order) and stats, once every process has finished its share. The
+    stats' all-gather is also the barrier: after it, every process's cells are written (fsynced), and
+    process 0 reads them from the run directory. Counts are summed, seconds the longest process's (so
+    env_steps / rollout_s is the run's rate); the per-process figures are kept under "per_process"."""
+    import jax
+    import numpy as np
+    from effvla_jax import multihost
+
+    if jax.process_count() == 1:
+        return out["records"], out["stats"]
+    st = out["stats"]
+    counts = multihost.allgather(np.asarray([int(st[k]) for k in _SUMMED_STATS] + [int(st["stopped_early"])],
+                                            np.int32))
+    times = multihost.allgather(np.asarray([float(st[k]) for k in _TIMED_STATS], np.float32))
+    stats = dict(st)
+    for j, k in enumerate(_SUMMED_STATS):
+        stats[k] = int(counts[:, j].sum())
+    for j, k in enumerate(_TIMED_STATS):
+        stats[k] = float(times[:, j].max())
+    stats["stopped_early"] = bool(counts[:, -1].any())
+    stats["per_process"] = [{**{k: int(c[j]) for j, k in enumerate(_SUMMED_STATS)},
+                             **{k: float(t[j]) for j, k in enumerate(_TIMED_STATS)}} for c, t in zip(counts, times)]
+    stats["processes"] = jax.process_count()
+    done = store.finished()
+    return [done[c.id] for c in cells if c.id in done], stats
 
 
 def per_task_table(records: list[dict]) -> str:
