@@ -2,24 +2,16 @@
 numbers (bench/paper.py) beside ours, the record picked per cell, the binomial SE, the latency join."""
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 import re
-import sys
 from pathlib import Path
 
 import pytest
 
+from test_docs import load_make_results   # tests/ is on the path for its top-level modules
+
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def load_make_results():
-    spec = importlib.util.spec_from_file_location("make_results", ROOT / "bench" / "make_results.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["make_results"] = module     # dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
 
 
 make_results = load_make_results()
