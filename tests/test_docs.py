@@ -28,9 +28,9 @@ def test_readme_starts_with_the_two_commands_ci_runs():
     assert len(lines) <= 150
     block = lines[lines.index("```bash") + 1: lines.index("```")]
     commands = [line.split("#")[0].strip() for line in block]
-    assert commands == ["./install.sh", "python -m pytest -q"]
+    assert commands == ["./install.sh", "python -m pytest -q -n 2"]
     ci = [line.strip() for line in (ROOT / ".ci" / "run").read_text().splitlines()]
-    assert "./install.sh || exit 1" in ci and "python -m pytest -q" in ci
+    assert "./install.sh || exit 1" in ci and "python -m pytest -q -n 2" in ci
 
 
 @pytest.mark.parametrize("doc", DOCS, ids=lambda p: p.name)
