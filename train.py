@@ -233,8 +233,9 @@ def load_backbone(path: Path, spec: str, cfg: policy.PolicyConfig, seed: int) ->
         params, info = backbone_init.init_policy(jax.random.PRNGKey(seed), cfg, path)
     except ValueError as e:
         raise SystemExit(f"train.py: --backbone {spec}: {e}") from None
-    print(f"[train] --backbone: {', '.join(info['loaded'])} from {info['path']} ({info['substrate']} "
-          f"{info['scale']}, step {info['step']}); head: {info['head']}", file=sys.stderr)
+    if multihost.is_primary():
+        print(f"[train] --backbone: {', '.join(info['loaded'])} from {info['path']} ({info['substrate']} "
+              f"{info['scale']}, step {info['step']}); head: {info['head']}", file=sys.stderr)
     return params, {"given": spec, **info}
 
 

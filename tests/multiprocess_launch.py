@@ -37,9 +37,12 @@ def launch(script: str, argv: list[str], n: int, devices: int = 1, timeout: floa
     return [out for _, out in results]
 
 
+GRACE_S = 30.0   # s: how long the others may take to exit once one process has failed
+
+
 def run_processes(script: str, argvs: list[list[str]], devices: int = 1, timeout: float = 600) -> list[tuple[int, str]]:
     """(exit code, output) of each process; process i runs `python script argvs[i]` plus its distributed
-    flags (none for a single process). Once one fails, or at the timeout, the rest are killed."""
+    flags (none for a single process). Once one fails (after GRACE_S), or at the timeout, the rest are killed."""
     n, port = len(argvs), free_port()
     logs = [tempfile.TemporaryFile(mode="w+") for _ in range(n)]
     procs = []
@@ -51,7 +54,14 @@ def run_processes(script: str, argvs: list[list[str]], devices: int = 1, timeout
     deadline = time.monotonic() + timeout
     try:
         while any(p.poll() is None for p in procs):
-            if any(p.returncode not in (None, 0) for p in procs) or time.monotonic() > deadline:
+            if time.monotonic() > deadline:
+                break
+            if any(p.returncode not in (None, 0) for p in procs):
+                # The others get a short grace to end on their own (a failure seen by every process exits
+                # each with its own message); whatever still runs then would wait on the failed one.
+                grace = time.monotonic() + GRACE_S
+                while any(p.poll() is None for p in procs) and time.monotonic() < min(grace, deadline):
+                    time.sleep(0.2)
                 break
             time.sleep(0.5)
     finally:
