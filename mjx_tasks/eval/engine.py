@@ -150,6 +150,38 @@ def device_list(cfg: EngineConfig, policy: PolicySpec) -> list:
     return devs
 
 
+def batch_size(cfg: EngineConfig) -> tuple[int, int]:
+    """(devices, worlds per batch): batches hold a multiple of the device count, so each device gets the
+    same number of worlds."""
+    n_dev = len(jax.local_devices()) if cfg.devices is None else cfg.devices
+    step = max(1, n_dev)
+    return n_dev, max(step, cfg.max_worlds // step * step)
+
+
+def scene_runtime(cfg: EngineConfig, suite: str, scene_tasks: tuple[int, ...], worlds: int, axes: list[str],
+                  policy_factory: PolicyFactory, n_dev: int) -> SceneRuntime:
+    """A scene's env for batches of `worlds` worlds split over the devices (all on one device for a
+    host-callback policy)."""
+    d = len(jax.local_devices()[:n_dev])
+    rt = build_scene(cfg, suite, scene_tasks, -(-worlds // d), axes, policy_factory)
+    if len(device_list(cfg, rt.policy)) != d:   # a host-callback policy runs on one device
+        rt = build_scene(cfg, suite, scene_tasks, worlds, axes, policy_factory)
+    return rt
+
+
+def horizon_of(cfg: EngineConfig, env: Any) -> int:
+    return env.horizon if cfg.max_steps is None else min(cfg.max_steps, env.horizon)
+
+
+def program(rt: SceneRuntime, devs: list, horizon: int, local: tuple[int, ...], args: tuple) -> Any:
+    """The scene's batch program for (traced worlds, horizon), lowered and compiled on first use."""
+    key = (local, horizon)
+    if key not in rt.programs:
+        fn = over_devices(batch_program(rt.benv, rt.policy, horizon, local), devs)
+        rt.programs[key] = fn.lower(*args).compile() if hasattr(fn, "lower") else fn
+    return rt.programs[key]
+
+
 @dataclass
 class _Prepared:
     """A batch ready to run: its scene runtime, padded batch, program arguments and compiled program."""
@@ -178,10 +210,7 @@ def _prepare(cfg: EngineConfig, b: grid_lib.Batch, ctx: dict) -> _Prepared:
             # Big batches: one scene's env at a time (GPU memory); a prefetch keeps the running one alive.
             for k in [k for k in runtimes if k != ctx.get("running")]:
                 del runtimes[k]
-        d = len(jax.local_devices()[:n_dev])
-        rt = build_scene(cfg, b.suite, b.scene_tasks, -(-b.num_worlds // d), ctx["axes"], ctx["policy_factory"])
-        if len(device_list(cfg, rt.policy)) != d:   # a host-callback policy runs on one device
-            rt = build_scene(cfg, b.suite, b.scene_tasks, b.num_worlds, ctx["axes"], ctx["policy_factory"])
+        rt = scene_runtime(cfg, b.suite, b.scene_tasks, b.num_worlds, ctx["axes"], ctx["policy_factory"], n_dev)
         runtimes[key] = rt
     devs = device_list(cfg, rt.policy)
     n_local = rt.env.num_worlds
@@ -189,7 +218,7 @@ def _prepare(cfg: EngineConfig, b: grid_lib.Batch, ctx: dict) -> _Prepared:
     if n < b.num_worlds:
         raise RuntimeError(f"batch of {b.num_worlds} worlds does not fit {len(devs)} x {n_local} worlds")
     b = dataclasses.replace(b, num_worlds=n)
-    horizon = rt.env.horizon if cfg.max_steps is None else min(cfg.max_steps, rt.env.horizon)
+    horizon = horizon_of(cfg, rt.env)
     rec = _recorded(b, cfg.record, ctx["first_batch_of"]) if cfg.record else []
     local = tuple(sorted({w % n_local for w in rec}))
     pert, instructions = batch_perturbation(b, cells, ctx["axes"], rt.info, cfg.seed, cfg.modes)
@@ -198,13 +227,9 @@ def _prepare(cfg: EngineConfig, b: grid_lib.Batch, ctx: dict) -> _Prepared:
     inits = jnp.asarray([j.episode % rt.env.num_init_states for j in jobs], jnp.int32)
     extra = {k: jnp.asarray(v) for k, v in (rt.policy.encode(instructions) if rt.policy.encode else {}).items()}
     args = (rt.policy.params, jax.random.fold_in(jax.random.PRNGKey(cfg.seed), b.index), tasks, inits, pert, extra)
-    prog_key = (local, horizon)
     t0 = time.perf_counter()
-    if prog_key not in rt.programs:
-        fn = over_devices(batch_program(rt.benv, rt.policy, horizon, local), devs)
-        rt.programs[prog_key] = fn.lower(*args).compile() if hasattr(fn, "lower") else fn
-    return _Prepared(b, rt, devs, horizon, rec, local, instructions, inits, args, rt.programs[prog_key],
-                     time.perf_counter() - t0)
+    fn = program(rt, devs, horizon, local, args)
+    return _Prepared(b, rt, devs, horizon, rec, local, instructions, inits, args, fn, time.perf_counter() - t0)
 
 
 def run(cfg: EngineConfig, policy_factory: PolicyFactory, store: grid_lib.ResultStore,
@@ -215,10 +240,7 @@ def run(cfg: EngineConfig, policy_factory: PolicyFactory, store: grid_lib.Result
     (the results are the same; only the wall time changes)."""
     cells = cfg.cells
     axes = [a for a in dict.fromkeys(c.axis for c in cells) if a != grid_lib.NONE_AXIS]
-    n_dev = len(jax.local_devices()) if cfg.devices is None else cfg.devices
-    # Batches hold a multiple of the device count (each device gets the same number of worlds).
-    step = max(1, n_dev)
-    max_worlds = max(step, cfg.max_worlds // step * step)
+    n_dev, max_worlds = batch_size(cfg)
     done = store.finished()
     batches = _batches(cfg, done, max_worlds)
     first_batch_of: dict[int, int] = {}

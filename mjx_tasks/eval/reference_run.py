@@ -22,7 +22,7 @@ import numpy as np
 
 from mjx_tasks.assets.progress import Progress
 from mjx_tasks.eval import engine, grid as grid_lib
-from mjx_tasks.eval.rollout import batch_program, check_batch, over_devices
+from mjx_tasks.eval.rollout import check_batch
 from perturbations import cells as pcells
 from perturbations.reference import names, protocol, scoring
 from perturbations.reference.table import ReferenceTable, Task
@@ -101,8 +101,7 @@ def run(table: ReferenceTable, suites: Sequence[str], axes: Sequence[str] | None
         instructions: str = "reference", runtimes: dict | None = None) -> dict:
     """Run every unfinished chunk; returns {"tasks": [(Task, success)] of all finished chunks, "records",
     "stats"}. cfg supplies seed, max_steps, max_worlds, devices, rendering, progress and time budget."""
-    n_dev = len(jax.local_devices()) if cfg.devices is None else cfg.devices
-    max_worlds = max(n_dev, cfg.max_worlds // n_dev * n_dev)
+    n_dev, max_worlds = engine.batch_size(cfg)
     plan, scene_axes = chunks(table, suites, axes, max_worlds)
     sizes: dict[tuple[str, str], int] = {}     # worlds of a scene's batches: its largest chunk (one program)
     for c in plan:
@@ -143,12 +142,8 @@ def _run_chunk(c: Chunk, axes: list[str], size: int, table: ReferenceTable, cfg:
     if rt is None:
         if cfg.max_worlds > 64:
             runtimes.clear()   # big batches: one scene's env at a time (GPU memory)
-        per_device = -(-size // n_dev)
         scene_cfg = dataclasses.replace(cfg, modes={a: MODES[a] for a in axes if a in MODES})
-        rt = engine.build_scene(scene_cfg, c.suite, c.task_ids, per_device, axes, policy_factory)
-        if len(engine.device_list(cfg, rt.policy)) != n_dev:   # a host-callback policy runs on one device
-            rt = engine.build_scene(scene_cfg, c.suite, c.task_ids, size, axes, policy_factory)
-        runtimes[key] = rt
+        rt = runtimes[key] = engine.scene_runtime(scene_cfg, c.suite, c.task_ids, size, axes, policy_factory, n_dev)
     devs = engine.device_list(cfg, rt.policy)
     n = rt.env.num_worlds * len(devs)
     worlds = [protocol.world_perturbation(t, rt.info, table, instructions=instructions, seed=cfg.seed)
@@ -159,14 +154,12 @@ def _run_chunk(c: Chunk, axes: list[str], size: int, table: ReferenceTable, cfg:
     tasks = jnp.asarray([c.task_ids.index(w.task.base) for w in padded], jnp.int32)
     inits = jnp.zeros(n, jnp.int32)                       # every reference task starts from init state 0
     extra = {k: jnp.asarray(v) for k, v in (rt.policy.encode(prompts) if rt.policy.encode else {}).items()}
-    horizon = rt.env.horizon if cfg.max_steps is None else min(cfg.max_steps, rt.env.horizon)
+    horizon = engine.horizon_of(cfg, rt.env)
     args = (rt.policy.params, jax.random.fold_in(jax.random.PRNGKey(cfg.seed), c.index), tasks, inits, pert, extra)
     t0 = time.perf_counter()
-    if horizon not in rt.programs:
-        fn = over_devices(batch_program(rt.benv, rt.policy, horizon, ()), devs)
-        rt.programs[horizon] = fn.lower(*args).compile() if hasattr(fn, "lower") else fn
+    fn = engine.program(rt, devs, horizon, (), args)
     t1 = time.perf_counter()
-    summary, _ = rt.programs[horizon](*args)
+    summary, _ = fn(*args)
     summary = jax.tree.map(np.asarray, summary)
     wall = time.perf_counter() - t1
     check_batch(summary, rt.policy.name)
