@@ -56,7 +56,7 @@ TABLES: dict[str, Table] = {
         ("substrate", "scale", "suite", "episodes", "success_rate", "train_minutes")),
     "train.jsonl": Table(
         "Training throughput", "`train.py --record` (steady state of a run) and `train.py bench`",
-        ("kind", "substrate", "scale", "stage", "batch", "samples_per_s", "mfu", "step_ms", "fits")),
+        ("kind", "substrate", "scale", "stage", "batch", "vocab_size", "samples_per_s", "mfu", "step_ms", "fits")),
     "expert.jsonl": Table(
         "Scripted expert, LIBERO (MJX-warp, GPU)", "`eval.py --grid libero --policy expert --record ...`",
         ("suite", "task", "episodes", "success_rate")),
