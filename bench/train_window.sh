@@ -9,7 +9,9 @@
 # so it outlives the call; `poll` waits up to POLL_S (540) seconds for it, prints the log's tail and copies
 # the records to $OUT each time, so a machine lost mid-chain still leaves what finished.
 # The environment of `start` (DATA, SESSION_MINUTES, EVAL_TIME_BUDGET, ...) goes to train_session.sh;
-# EFFVLA_COMMIT should name the commit that travelled (with TREE, the archived one).
+# EFFVLA_COMMIT names the commit that travelled (default with TREE: the COMMIT file bench/stage_tree.sh wrote
+# beside it). Before the chain starts, a preflight imports what every part needs and loads the tokenizer, so a
+# missing piece ends `start` in one line instead of failing minutes later inside train.py.
 set -uo pipefail
 R=/tmp/results
 POLL_S=${POLL_S:-540}
@@ -28,6 +30,12 @@ case "${1:-}" in
     shift
     # NO_PAYLOAD=1: the packages are already importable (the CPU rehearsal of this script).
     [ -n "${NO_PAYLOAD:-}" ] || { cp .device/3/* /tmp/payload/ && bash .device/3/install.sh; } || exit 1
+    # The tokenizer package bench/stage_tree.sh staged beside the tree (the GPU image has none).
+    STAGED=$(dirname "${TREE:-/tmp/stage/tree.tar.xz}")
+    if [ -f "$STAGED/qwen.tar.xz" ]; then mkdir -p /tmp/site && tar -xJf "$STAGED/qwen.tar.xz" -C /tmp/site || exit 1; fi
+    if [ -n "${TREE:-}" ] && [ -z "${EFFVLA_COMMIT:-}" ] && [ -f "$STAGED/COMMIT" ]; then
+      export EFFVLA_COMMIT=$(cat "$STAGED/COMMIT")
+    fi
     # TREE=.carry/tree.tar.xz (git archive of a commit): run exactly that commit, not the working tree that
     # travelled (which may hold someone's uncommitted edits); the packs still come from this tree's .carry.
     rm -rf /tmp/repo && mkdir -p /tmp/repo "$R" || exit 1
@@ -38,6 +46,9 @@ case "${1:-}" in
     fi
     cd /tmp/repo
     export PYTHONPATH=/tmp/site:/tmp/repo RESULTS=$R
+    python -c "import mujoco, warp, mujoco.mjx, train, eval; from effvla_jax.tokenizer import QwenTokenizer; QwenTokenizer.load()" \
+      || { echo "train_window: preflight failed (above); nothing started" >&2; exit 1; }
+    echo "preflight ok: commit ${EFFVLA_COMMIT:-(working tree)}"
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null
     setsid nohup bash -c 'echo $$ > /tmp/chain.pid; bash bench/gpu_session.sh unpack; bash bench/train_session.sh "$@"; echo "=== chain exit $?"' \
       chain "$@" > "$R/chain.log" 2>&1 < /dev/null &
