@@ -20,6 +20,7 @@ import mujoco
 import numpy as np
 
 from mjx_tasks.assets import scene_background
+from mjx_tasks.sim.perturbation import Perturbation
 from perturbations.base import SceneInfo, check_level
 
 NAME = "background"
@@ -47,15 +48,15 @@ def _candidates(m: mujoco.MjModel) -> dict[str, tuple[np.ndarray, np.ndarray, np
     return out
 
 
-def identity(scene: SceneInfo) -> dict:
-    return {"model": {"geom_matid": jnp.asarray(scene.mj_model.geom_matid, jnp.int32)}}
+def identity(scene: SceneInfo) -> Perturbation:
+    return Perturbation(model={"geom_matid": jnp.asarray(scene.mj_model.geom_matid, jnp.int32)})
 
 
-def sample(key: jax.Array, level: int, scene: SceneInfo) -> dict:
+def sample(key: jax.Array, level: int, scene: SceneInfo) -> Perturbation:
     level = check_level(level)
-    matid = identity(scene)["model"]["geom_matid"]
+    matid = identity(scene).model["geom_matid"]
     if level == 0:
-        return {"model": {"geom_matid": matid}}
+        return Perturbation(model={"geom_matid": matid})
     cands = _candidates(scene.mj_model)
     roles, half = LEVEL_PLAN[level]
     for role in roles:
@@ -65,4 +66,4 @@ def sample(key: jax.Array, level: int, scene: SceneInfo) -> dict:
         pick = near if half == "near" else far
         k = jax.random.fold_in(key, scene_background.ROLES.index(role))
         matid = matid.at[jnp.asarray(geoms)].set(jnp.asarray(pick)[jax.random.randint(k, (), 0, len(pick))])
-    return {"model": {"geom_matid": matid}}
+    return Perturbation(model={"geom_matid": matid})

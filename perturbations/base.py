@@ -1,11 +1,14 @@
 """What every LIBERO-Plus axis provides, and how a cell's per-world perturbations are assembled.
 
-An axis is a module with
-    sample(key, level, scene: SceneInfo) -> dict      # ONE world's perturbation (a pytree)
-    identity(scene: SceneInfo) -> dict                # the same structure, changing nothing
-deterministic in `key`; `level` 0 is the identity, 1..5 harder. The returned dict uses the keys the env
-understands (mjx_tasks.sim.env.PERTURBATION_KEYS: "model", "qpos_delta", "nullspace_target") plus
-axis-specific entries for wrappers and policies ("image" for sensor noise, "instruction" for language).
+An axis is a module (or, for axes with modes, an object) with
+    sample(key, level, scene: SceneInfo) -> Perturbation      # ONE world's perturbation (a pytree)
+    identity(scene: SceneInfo) -> Perturbation                # the same structure, changing nothing
+deterministic in `key`; `level` 0 is the identity, 1..5 harder. A Perturbation
+(mjx_tasks.sim.perturbation) sets the parts the axis perturbs and leaves the others None: the env applies
+`model`, `qpos_delta`, `nullspace_target` and `reset_qpos`, BatchedEnv's image transform reads `image`
+(sensor noise), the policy's prompt `instruction` (language); `layout` is the layout axis's own
+bookkeeping. Axes whose draw depends on the world's start state (init, layout) also have
+    resolve(pert, scene, task, init_state) -> Perturbation    # `sample`'s draw made exact for that world
 A cell (suite x axis x level) is one batch: `batch(axis, key, level, scene, task, episode)` draws one
 perturbation per world from a key folded with (task, episode), so episode i of a task gets the same
 perturbation whatever the batch size or order.
@@ -19,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_tasks.assets.tasks import SceneInfo
+from mjx_tasks.sim.perturbation import Perturbation
 
 LEVELS = (0, 1, 2, 3, 4, 5)
 
@@ -32,9 +36,9 @@ def scene_info(env) -> SceneInfo:
 class Axis(Protocol):
     NAME: str
 
-    def sample(self, key: jax.Array, level: int, scene: SceneInfo) -> dict: ...
+    def sample(self, key: jax.Array, level: int, scene: SceneInfo) -> Perturbation: ...
 
-    def identity(self, scene: SceneInfo) -> dict: ...
+    def identity(self, scene: SceneInfo) -> Perturbation: ...
 
 
 def check_level(level: int) -> int:
@@ -43,7 +47,8 @@ def check_level(level: int) -> int:
     return int(level)
 
 
-def batch(axis: Axis, key: jax.Array, level: int, scene: SceneInfo, task: jax.Array, episode: jax.Array) -> dict:
+def batch(axis: Axis, key: jax.Array, level: int, scene: SceneInfo, task: jax.Array,
+          episode: jax.Array) -> Perturbation:
     """Per-world perturbations for worlds running (task[i], episode[i]): leading axis = worlds."""
     level = check_level(level)
     keys = jax.vmap(lambda t, e: jax.random.fold_in(jax.random.fold_in(key, t), e))(

@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 
+from mjx_tasks.sim.perturbation import Perturbation
 from perturbations.base import SceneInfo, check_level
 
 NAME = "camera"
@@ -85,10 +86,10 @@ def camera_id(m: mujoco.MjModel) -> int:
     return int(c)
 
 
-def identity(scene: SceneInfo) -> dict:
+def identity(scene: SceneInfo) -> Perturbation:
     m = scene.mj_model
-    return {"model": {"cam_pos": jnp.asarray(m.cam_pos, jnp.float32),
-                      "cam_quat": jnp.asarray(m.cam_quat, jnp.float32)}}
+    return Perturbation(model={"cam_pos": jnp.asarray(m.cam_pos, jnp.float32),
+                               "cam_quat": jnp.asarray(m.cam_quat, jnp.float32)})
 
 
 def draw(key: jax.Array, level: int) -> jax.Array:
@@ -110,12 +111,12 @@ def draw(key: jax.Array, level: int) -> jax.Array:
     return jnp.stack([h, v, s, r, e]).astype(jnp.float32)
 
 
-def sample(key: jax.Array, level: int, scene: SceneInfo) -> dict:
+def sample(key: jax.Array, level: int, scene: SceneInfo) -> Perturbation:
     if check_level(level) == 0:
         return identity(scene)
     m = scene.mj_model
     c = camera_id(m)
     h, v, s, r, e = draw(key, level)
     pos, quat = agentview_pose(m.cam_pos[c], m.cam_quat[c], h, v, s, r, e)
-    base = identity(scene)["model"]
-    return {"model": {"cam_pos": base["cam_pos"].at[c].set(pos), "cam_quat": base["cam_quat"].at[c].set(quat)}}
+    base = identity(scene).model
+    return Perturbation(model={"cam_pos": base["cam_pos"].at[c].set(pos), "cam_quat": base["cam_quat"].at[c].set(quat)})

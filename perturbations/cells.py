@@ -17,6 +17,7 @@ result goes to `BatchedEnv.reset(..., perturbation=...)` as it is.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 from types import ModuleType
 from typing import Any, Sequence
@@ -26,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_tasks.assets import paths, scene_distractors
+from mjx_tasks.sim.perturbation import Perturbation
 from perturbations import background, base, camera, init, language, layout, light, noise
 
 AXES: dict[str, ModuleType] = {"camera": camera, "init": init, "noise": noise, "light": light,
@@ -124,8 +126,8 @@ def init_index(scene: base.SceneInfo, episodes: Any) -> np.ndarray:
 
 
 def cell(axis: str, key: jax.Array, level: int, scene: base.SceneInfo, tasks: Any, episodes: Any,
-         mode: str | None = None, init_states: Any = None) -> dict:
-    """The perturbation pytree (leading axis = worlds) for worlds running `tasks[i]` (positions in the
+         mode: str | None = None, init_states: Any = None) -> Perturbation:
+    """The perturbation (leading axis = worlds) for worlds running `tasks[i]` (positions in the
     env's tasks, as BatchedEnv.reset takes them), episode `episodes[i]`, at `level` of `axis`.
     `init_states` [N, 1 + nq + nv] are the worlds' start states; by default the stored ones of
     `init_index(scene, episodes)` (what the env loads for those init indices)."""
@@ -151,55 +153,58 @@ def cell(axis: str, key: jax.Array, level: int, scene: base.SceneInfo, tasks: An
     return pert
 
 
-def combine(perturbations: Sequence[dict]) -> dict:
+def combine(perturbations: Sequence[Perturbation]) -> Perturbation:
     """One perturbation applying several axes' cells to the same worlds: their model fields and other
-    entries side by side, their `qpos_delta`s summed (init moves the arm, layout the objects). Two
-    cells setting the same entry otherwise (e.g. two camera cells) are an error."""
-    out: dict = {}
+    parts side by side, their `qpos_delta`s summed (init moves the arm, layout the objects). Two cells
+    setting the same part otherwise (e.g. two camera cells) are an error."""
+    out = Perturbation()
     for p in perturbations:
-        for k, v in p.items():
-            if k == "qpos_delta" and k in out:
-                out[k] = out[k] + v
-            elif k == "model":
-                clash = set(out.get("model", {})) & set(v)
+        changes: dict[str, Any] = {}
+        for k, v in p.parts().items():
+            have = getattr(out, k)
+            if k == "model":
+                clash = set(have) & set(v)
                 if clash:
                     raise ValueError(f"two cells set the model field(s) {sorted(clash)}")
-                out["model"] = {**out.get("model", {}), **v}
-            elif k in out:
-                raise ValueError(f"two cells set {k!r}")
+                changes[k] = {**have, **v}
+            elif have is None:
+                changes[k] = v
+            elif k == "qpos_delta":
+                changes[k] = have + v
             else:
-                out[k] = v
+                raise ValueError(f"two cells set {k!r}")
+        out = dataclasses.replace(out, **changes)
     return out
 
 
-def instructions(perturbation: dict | None, scene: base.SceneInfo, tasks: Any) -> list[str]:
+def instructions(perturbation: Perturbation | None, scene: base.SceneInfo, tasks: Any) -> list[str]:
     """Each world's instruction: the language axis's rewrite where the perturbation carries one, else
     the task's own instruction."""
     tasks = np.asarray(tasks, np.int64).reshape(-1)
-    if perturbation and "instruction" in perturbation:
-        return language.texts(scene, tasks, np.asarray(perturbation["instruction"]).reshape(-1))
+    if perturbation is not None and perturbation.instruction is not None:
+        return language.texts(scene, tasks, np.asarray(perturbation.instruction).reshape(-1))
     return [scene.instructions[int(t)] for t in tasks]
 
 
-def describe(perturbation: dict | None) -> list[dict]:
+def describe(perturbation: Perturbation | None) -> list[dict]:
     """Per-world, JSON-ready summary of what a cell drew (for episode records): noise kind / severity,
     instruction index, layout moves; other axes are summarised by their model fields' names."""
-    if not perturbation:
+    if perturbation is None or not perturbation.parts():
         return []
     n = len(jax.tree.leaves(perturbation)[0])
     out: list[dict] = [{} for _ in range(n)]
-    if "image" in perturbation:
-        kind, sev = np.asarray(perturbation["image"]["kind"]), np.asarray(perturbation["image"]["severity"])
+    if perturbation.image is not None:
+        kind, sev = np.asarray(perturbation.image["kind"]), np.asarray(perturbation.image["severity"])
         for w in range(n):
             out[w]["noise"] = {"corruption": noise.CORRUPTIONS[int(kind[w])], "severity": int(sev[w])}
-    if "instruction" in perturbation:
-        for w, i in enumerate(np.asarray(perturbation["instruction"]).tolist()):
+    if perturbation.instruction is not None:
+        for w, i in enumerate(np.asarray(perturbation.instruction).tolist()):
             out[w]["instruction_index"] = int(i)
-    if "layout" in perturbation and "shifted" in perturbation["layout"]:
-        sh, pl = np.asarray(perturbation["layout"]["shifted"]), np.asarray(perturbation["layout"]["placed"])
+    if perturbation.layout is not None and "shifted" in perturbation.layout:
+        sh, pl = np.asarray(perturbation.layout["shifted"]), np.asarray(perturbation.layout["placed"])
         for w in range(n):
             out[w]["layout"] = {"shifted": int(sh[w].sum()), "distractors": int(pl[w].sum())}
-    if "nullspace_target" in perturbation:
-        for w, q in enumerate(np.asarray(perturbation["nullspace_target"])):
+    if perturbation.nullspace_target is not None:
+        for w, q in enumerate(np.asarray(perturbation.nullspace_target)):
             out[w]["init_target"] = np.round(q.astype(np.float64), 5).tolist()
     return out

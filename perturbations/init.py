@@ -16,8 +16,8 @@ toward the perturbed pose's hand orientation and posture (on CPU with robosuite'
 5-7 cm at the hand for r = 0.5), and the nullspace target stays perturbed for the whole episode.
 
 Two modes, both emitting `nullspace_target` and `reset_qpos` = nominal + r u (`reset_qpos` is the
-pose robosuite's controller was built at; mjx_tasks.sim.env uses its nominal pose for that cache until it
-reads this key):
+pose robosuite's controller was built at; mjx_tasks.sim.env uses its nominal pose for that cache unless
+the perturbation sets it):
 - "true" (default): the arm really starts at nominal + r u (`qpos_delta` on the arm joints; objects
   keep the task's init state), as if the reload did not happen;
 - "reference": the stored arm qpos, only the controller perturbed, as the reference evaluation runs.
@@ -27,6 +27,7 @@ into the exact `qpos_delta` (`sample` alone applies r u on top of the stored pos
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -34,6 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mjx_tasks.sim.perturbation import Perturbation
 from perturbations.base import SceneInfo, check_level
 
 NAME = "init"
@@ -50,31 +52,31 @@ class RobotInit:
         if self.mode not in MODES:
             raise ValueError(f"init mode must be one of {MODES}, got {self.mode!r}")
 
-    def sample(self, key: jax.Array, level: int, scene: SceneInfo) -> dict:
+    def sample(self, key: jax.Array, level: int, scene: SceneInfo) -> Perturbation:
         """One world: a uniformly random direction in joint space, at the level's radius."""
         r = RADII[check_level(level)]
         u = jax.random.normal(key, (7,), jnp.float32)
         u = u / jnp.linalg.norm(u)
         return _perturbation(scene, r * u, self.mode)
 
-    def identity(self, scene: SceneInfo) -> dict:
+    def identity(self, scene: SceneInfo) -> Perturbation:
         return _perturbation(scene, jnp.zeros(7, jnp.float32), self.mode)
 
-    def resolve(self, pert: dict, scene: SceneInfo, task: jax.Array, init_state: jax.Array) -> dict:
+    def resolve(self, pert: Perturbation, scene: SceneInfo, task: jax.Array, init_state: jax.Array) -> Perturbation:
         """True mode: set the arm joints' `qpos_delta` so that this world's arm starts exactly at the
         sampled pose (= its nullspace target), whatever arm qpos its init state stores. Unperturbed
         worlds (zero offset) and reference mode are returned unchanged."""
         if self.mode == "reference":
             return pert
         adr = np.asarray(scene.arm_qpos_adr)
-        target = jnp.asarray(pert["nullspace_target"], jnp.float32)
+        target = jnp.asarray(pert.nullspace_target, jnp.float32)
         offset = target - jnp.asarray(scene.nominal_arm_qpos, jnp.float32)
         stored = jnp.asarray(init_state, jnp.float32)[1 + adr]
         arm = jnp.where(jnp.any(offset != 0), target - stored, 0.0)
-        return {**pert, "qpos_delta": jnp.asarray(pert["qpos_delta"]).at[adr].set(arm)}
+        return dataclasses.replace(pert, qpos_delta=jnp.asarray(pert.qpos_delta).at[adr].set(arm))
 
 
-def _perturbation(scene: SceneInfo, offset: jax.Array, mode: str) -> dict:
+def _perturbation(scene: SceneInfo, offset: jax.Array, mode: str) -> Perturbation:
     nq = scene.mj_model.nq
     adr = np.asarray(scene.arm_qpos_adr)
     if adr.shape != (7,):
@@ -83,7 +85,7 @@ def _perturbation(scene: SceneInfo, offset: jax.Array, mode: str) -> dict:
     delta = jnp.zeros(nq, jnp.float32)
     if mode == "true":
         delta = delta.at[adr].set(offset)
-    return {"qpos_delta": delta, "nullspace_target": target, "reset_qpos": target}
+    return Perturbation(qpos_delta=delta, nullspace_target=target, reset_qpos=target)
 
 
 _DEFAULT = RobotInit()

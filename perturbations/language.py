@@ -7,7 +7,7 @@ hand-written task structures and templates), POOL per task and level:
   1 light paraphrase, 2 polite / framed request, 3 restructured (goal first, reordered clauses,
   synonyms), 4 verbose step-by-step with descriptive nouns, 5 verbose plus irrelevant context.
 A world's rewrite is an index into its task's pool: 0 is the original, 1 + (level - 1) * POOL + j the
-j-th rewrite of `level`. `sample` returns {"instruction": index}; the env ignores the key, and the
+j-th rewrite of `level`. `sample` returns Perturbation(instruction=index); the env ignores it, and the
 policy reads `text(scene, task, index)` (host side, before tokenizing).
 """
 from __future__ import annotations
@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mjx_tasks.sim.perturbation import Perturbation
 from perturbations.base import LEVELS, SceneInfo, check_level
 
 NAME = "language"
@@ -80,16 +81,16 @@ def texts(scene: SceneInfo, tasks, indices) -> list[str]:
 class Language:
     NAME: ClassVar[str] = NAME
 
-    def sample(self, key: jax.Array, level: int, scene: SceneInfo) -> dict:
+    def sample(self, key: jax.Array, level: int, scene: SceneInfo) -> Perturbation:
         """One world: a uniformly chosen rewrite of the level (the same choice for every task)."""
         level = check_level(level)
         if level == 0:
             return self.identity(scene)
         j = jax.random.randint(key, (), 0, pool_size())
-        return {"instruction": jnp.int32(1 + (level - 1) * pool_size()) + j.astype(jnp.int32)}
+        return Perturbation(instruction=jnp.int32(1 + (level - 1) * pool_size()) + j.astype(jnp.int32))
 
-    def identity(self, scene: SceneInfo) -> dict:
-        return {"instruction": jnp.int32(0)}
+    def identity(self, scene: SceneInfo) -> Perturbation:
+        return Perturbation(instruction=jnp.int32(0))
 
 
 _DEFAULT = Language()

@@ -13,12 +13,12 @@ Here, per world at reset, from the task's own init state and scene:
   K cm in libero_spatial and libero_10, 3K in libero_object, 2K in libero_goal, at level K). An offset is
   rejected when it would bring the group's footprints closer than MARGIN to another object, a fixture or
   the robot (or closer than they already were), or further outside the placement area; after TRIES
-  rejected draws the group stays (`layout.shifted` says which moved). Objects in or on fixtures stay: the
+  rejected draws the group stays (`layout["shifted"]` says which moved). Objects in or on fixtures stay: the
   env places fixtures per task (body_pos) and they do not move here (the reference moves fixture regions
   too).
 - COUNT[level] distractors (a scene built with `SceneEdits(distractors=5)`, mjx_tasks/assets/scene_distractors.py),
   in a random order, go to random free cells of the placement area, clear of every object after the
-  shift and of each other, upright with a random yaw (`layout.placed` says which).
+  shift and of each other, upright with a random yaw (`layout["placed"]` says which).
 `mode`: "either" (default) makes each world one kind of reference task or the other, as every reference
 layout task is (a fair coin per world; the reference's layout tasks are ~55% add, ~45% shift), "shift" or
 "distractors" one kind only, "both" both kinds on the same world.
@@ -28,6 +28,7 @@ layout task is (a fair coin per world; the reference's layout tasks are ~55% add
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -36,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_tasks.assets import scene_distractors
+from mjx_tasks.sim.perturbation import Perturbation
 from perturbations.base import SceneInfo, check_level
 from perturbations.layout_geometry import FAR, MARGIN, rect_distance, tables
 
@@ -62,7 +64,7 @@ class Layout:
         if self.mode not in MODES:
             raise ValueError(f"layout mode must be one of {MODES}, got {self.mode!r}")
 
-    def sample(self, key: jax.Array, level: int, scene: SceneInfo) -> dict:
+    def sample(self, key: jax.Array, level: int, scene: SceneInfo) -> Perturbation:
         """One world: the shift radius, the number of distractors, and the key `resolve` draws from."""
         level = check_level(level)
         count = COUNT[level] if self.mode != "shift" else 0
@@ -79,16 +81,16 @@ class Layout:
             radius, count = jnp.where(is_shift, radius, 0.0), jnp.where(is_shift, 0, count)
         return _perturbation(scene, raw, radius, count)
 
-    def identity(self, scene: SceneInfo) -> dict:
+    def identity(self, scene: SceneInfo) -> Perturbation:
         return _perturbation(scene, jnp.zeros(2, jnp.uint32), 0.0, 0)
 
-    def resolve(self, pert: dict, scene: SceneInfo, task: jax.Array, init_state: jax.Array) -> dict:
+    def resolve(self, pert: Perturbation, scene: SceneInfo, task: jax.Array, init_state: jax.Array) -> Perturbation:
         return resolve(pert, scene, task, init_state)
 
 
-def _perturbation(scene: SceneInfo, key: jax.Array, radius, count) -> dict:
-    return {"qpos_delta": jnp.zeros(scene.mj_model.nq, jnp.float32),
-            "layout": {"key": key, "radius": jnp.float32(radius), "count": jnp.int32(count)}}
+def _perturbation(scene: SceneInfo, key: jax.Array, radius, count) -> Perturbation:
+    return Perturbation(qpos_delta=jnp.zeros(scene.mj_model.nq, jnp.float32),
+                        layout={"key": key, "radius": jnp.float32(radius), "count": jnp.int32(count)})
 
 
 def _quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
@@ -167,12 +169,12 @@ def _distractors(tb, task, key, count, obj_xy, rad):
     return targets, placed
 
 
-def resolve(pert: dict, scene: SceneInfo, task: jax.Array, init_state: jax.Array) -> dict:
+def resolve(pert: Perturbation, scene: SceneInfo, task: jax.Array, init_state: jax.Array) -> Perturbation:
     """This world's `qpos_delta` for the layout drawn in `pert` (see the module docstring), given its
-    task (position in the scene's tasks) and flattened init state. Adds `layout.shifted` [N] (objects
-    moved) and `layout.placed` [D] (distractors on the table)."""
+    task (position in the scene's tasks) and flattened init state. Adds `layout["shifted"]` [N] (objects
+    moved) and `layout["placed"]` [D] (distractors on the table)."""
     tb = tables(scene)
-    lay = pert["layout"]
+    lay = pert.layout
     k_shift, k_dist = jax.random.split(jnp.asarray(lay["key"], jnp.uint32))
     q = jnp.asarray(init_state, jnp.float32)[1:1 + scene.mj_model.nq]
     qadr = np.asarray(tb.obj_qadr)
@@ -187,7 +189,7 @@ def resolve(pert: dict, scene: SceneInfo, task: jax.Array, init_state: jax.Array
         targets, placed = _distractors(tb, task, k_dist, jnp.asarray(lay["count"], jnp.int32), centres + shift, rad)
         for k, a in enumerate(np.asarray(tb.d_qadr)):
             delta = delta.at[a:a + 7].set(jnp.where(placed[k], targets[k] - jnp.asarray(tb.d_parked[k]), 0.0))
-    return {**pert, "qpos_delta": delta, "layout": {**lay, "shifted": moved, "placed": placed}}
+    return dataclasses.replace(pert, qpos_delta=delta, layout={**lay, "shifted": moved, "placed": placed})
 
 
 _DEFAULT = Layout()

@@ -20,6 +20,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from mjx_tasks.sim.perturbation import Perturbation
 from perturbations.base import SceneInfo, check_level
 from perturbations.camera import axis_angle_quat, rotate
 
@@ -31,13 +32,13 @@ SHIFT_MAX = 1.0                       # m, horizontal
 FIELDS = ("light_diffuse", "light_specular", "light_ambient", "light_dir", "light_pos", "light_castshadow")
 
 
-def identity(scene: SceneInfo) -> dict:
+def identity(scene: SceneInfo) -> Perturbation:
     m = scene.mj_model
     if m.nlight == 0:
         raise ValueError("the scene has no lights to perturb")
     model = {f: jnp.asarray(getattr(m, f), jnp.float32) for f in FIELDS if f != "light_castshadow"}
     model["light_castshadow"] = jnp.asarray(m.light_castshadow, bool)
-    return {"model": model}
+    return Perturbation(model=model)
 
 
 def _factor(key: jax.Array, u: jax.Array, shape=()) -> jax.Array:
@@ -55,11 +56,11 @@ def _tilt(key: jax.Array, d: jax.Array, degrees: jax.Array) -> jax.Array:
     return out / jnp.linalg.norm(out)
 
 
-def sample(key: jax.Array, level: int, scene: SceneInfo) -> dict:
+def sample(key: jax.Array, level: int, scene: SceneInfo) -> Perturbation:
     level = check_level(level)
-    base = identity(scene)["model"]
+    base = identity(scene).model
     if level == 0:
-        return {"model": base}
+        return Perturbation(model=base)
     n = base["light_pos"].shape[0]
     ku, kd, ks, ka, kt, kp, kc = jax.random.split(key, 7)
     u = (level - 1 + jax.random.uniform(ku, (), minval=0.25, maxval=1.0)) / 5
@@ -71,6 +72,6 @@ def sample(key: jax.Array, level: int, scene: SceneInfo) -> dict:
     radius = u * SHIFT_MAX * jnp.sqrt(jax.random.uniform(jax.random.fold_in(kp, 1), (n,)))
     pos = base["light_pos"] + jnp.stack([radius * jnp.cos(ang), radius * jnp.sin(ang), jnp.zeros(n)], -1)
     shadows = jax.random.bernoulli(kc, u, (n,))
-    return {"model": {"light_diffuse": diffuse, "light_specular": specular,
-                      "light_ambient": jnp.broadcast_to(ambient, base["light_ambient"].shape),
-                      "light_dir": dirs, "light_pos": pos, "light_castshadow": shadows}}
+    return Perturbation(model={"light_diffuse": diffuse, "light_specular": specular,
+                               "light_ambient": jnp.broadcast_to(ambient, base["light_ambient"].shape),
+                               "light_dir": dirs, "light_pos": pos, "light_castshadow": shadows})

@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mjx_tasks.sim.perturbation import Perturbation
 from perturbations.base import SceneInfo, check_level
 
 NAME = "noise"
@@ -256,17 +257,17 @@ def apply(images: jax.Array, params: dict) -> jax.Array:
 
 # -- the axis --------------------------------------------------------------------------------------
 
-def identity(scene: SceneInfo | None = None) -> dict:
-    return {"image": {"kind": jnp.zeros((), jnp.int32), "severity": jnp.zeros((), jnp.int32),
-                      "seed": jnp.zeros((), jnp.uint32), "redraw": jnp.zeros((), jnp.int32)}}
+def identity(scene: SceneInfo | None = None) -> Perturbation:
+    return Perturbation(image={"kind": jnp.zeros((), jnp.int32), "severity": jnp.zeros((), jnp.int32),
+                               "seed": jnp.zeros((), jnp.uint32), "redraw": jnp.zeros((), jnp.int32)})
 
 
-def sample(key: jax.Array, level: int, scene: SceneInfo | None = None) -> dict:
+def sample(key: jax.Array, level: int, scene: SceneInfo | None = None) -> Perturbation:
     level = check_level(level)
     if level == 0:
         return identity(scene)
     kk, ks, kr = jax.random.split(key, 3)
     kind = jax.random.randint(kk, (), 1, len(CORRUPTIONS), dtype=jnp.int32)
     severity = 2 * level - 1 + jax.random.bernoulli(ks).astype(jnp.int32)
-    return {"image": {"kind": kind, "severity": severity, "seed": jax.random.bits(kr, (), jnp.uint32),
-                      "redraw": jnp.zeros((), jnp.int32)}}
+    return Perturbation(image={"kind": kind, "severity": severity, "seed": jax.random.bits(kr, (), jnp.uint32),
+                               "redraw": jnp.zeros((), jnp.int32)})

@@ -16,6 +16,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -24,9 +25,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 AXES = ("camera", "init", "noise", "light", "background", "layout", "language")
 
 
-def world_cells(scene, key, task: int, episode: int, levels: tuple[int, ...]) -> tuple[dict, list[tuple[str, int]]]:
-    """The batch: world 0 unperturbed, then (axis, level) for every axis and level, each world carrying
-    every axis (its own at `level`, the rest at 0) so that all worlds share one pytree structure."""
+def world_cells(scene, key, task: int, episode: int, levels: tuple[int, ...]) -> tuple[Any, list[tuple[str, int]]]:
+    """The batch (a Perturbation): world 0 unperturbed, then (axis, level) for every axis and level, each world
+    carrying every axis (its own at `level`, the rest at 0) so that all worlds share one pytree structure."""
     import jax
 
     from perturbations import cells

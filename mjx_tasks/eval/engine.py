@@ -34,6 +34,7 @@ from mjx_tasks.eval import rerun_log, video
 from mjx_tasks.eval.rollout import batch_program, check_batch, over_devices
 from mjx_tasks.sim.batched import BatchedEnv, RenderConfig
 from mjx_tasks.sim.env import EnvConfig, LiberoEnv
+from mjx_tasks.sim.perturbation import Perturbation
 from mjx_tasks.sim.policy import PolicySpec
 from perturbations import base, cells as pcells
 
@@ -68,30 +69,33 @@ def _scene_of(suite: str, task: int) -> str:
     return load_task(suite, task)["scene"]
 
 
-def merge_worlds(acc: dict, tree: dict, mask: np.ndarray) -> dict:
-    """World-wise merge: where `mask`, take `tree`'s leaves; keys only one side has are kept whole (the
-    other side's worlds hold that side's identity there)."""
-    out = dict(acc)
-    for k, v in tree.items():
-        if k not in out:
-            out[k] = v
-        elif isinstance(v, dict):
-            out[k] = merge_worlds(out[k], v, mask)
-        else:
-            m = jnp.asarray(mask).reshape((-1,) + (1,) * (jnp.ndim(v) - 1))
-            out[k] = jnp.where(m, v, out[k])
-    return out
+def merge_worlds(acc: Perturbation, tree: Perturbation, mask: np.ndarray) -> Perturbation:
+    """World-wise merge: where `mask`, take `tree`'s leaves; parts (and model fields, dict entries) only
+    one side sets are kept whole (the other side's worlds hold that side's identity there)."""
+    return dataclasses.replace(acc, **{k: _merge(getattr(acc, k), v, mask) for k, v in tree.parts().items()})
+
+
+def _merge(acc: Any, tree: Any, mask: np.ndarray) -> Any:
+    if acc is None:
+        return tree
+    if isinstance(tree, dict):
+        out = dict(acc)
+        for k, v in tree.items():
+            out[k] = _merge(out[k], v, mask) if k in out else v
+        return out
+    m = jnp.asarray(mask).reshape((-1,) + (1,) * (jnp.ndim(tree) - 1))
+    return jnp.where(m, tree, acc)
 
 
 def batch_perturbation(batch: grid_lib.Batch, cells: list[grid_lib.Cell], axes: list[str], info: Any,
-                       seed: int, modes: dict[str, str]) -> tuple[dict, list[str]]:
-    """(perturbation pytree [N, ...] for BatchedEnv.reset, each world's instruction)."""
+                       seed: int, modes: dict[str, str]) -> tuple[Perturbation, list[str]]:
+    """(perturbation [N, ...] for BatchedEnv.reset, each world's instruction)."""
     n = batch.num_worlds
     jobs = list(batch.jobs) + [batch.jobs[-1]] * (n - len(batch.jobs))
     pos = np.asarray([batch.scene_tasks.index(j.task) for j in jobs])
     eps = np.asarray([j.episode for j in jobs])
     cell_of = np.asarray([j.cell for j in jobs])
-    merged: dict = {}
+    merged = Perturbation()
     for axis in axes:
         tree = pcells.cell(axis, jax.random.PRNGKey(0), 0, info, pos, eps, mode=modes.get(axis))  # identity
         for ci in sorted({int(c) for c in cell_of}):
@@ -102,9 +106,8 @@ def batch_perturbation(batch: grid_lib.Batch, cells: list[grid_lib.Cell], axes: 
             part = pcells.cell(axis, cell_key(seed, c), c.level, info, pos[sel], eps[sel], mode=modes.get(axis))
             tree = jax.tree.map(lambda full, p: jnp.asarray(full).at[sel].set(p), tree, part)
         mask = np.asarray([cells[int(c)].axis == axis for c in cell_of])
-        merged = merge_worlds(merged, tree, mask) if merged else tree
-    instructions = pcells.instructions(merged, info, pos) if merged else [info.instructions[int(p)] for p in pos]
-    return merged, instructions
+        merged = merge_worlds(merged, tree, mask)
+    return merged, pcells.instructions(merged, info, pos)
 
 
 def _recorded(batch: grid_lib.Batch, per_cell: int, first_batch_of: dict[int, int]) -> list[int]:

@@ -23,6 +23,7 @@ import numpy as np
 from mjx_tasks.assets.progress import Progress
 from mjx_tasks.eval import engine, grid as grid_lib
 from mjx_tasks.eval.rollout import check_batch
+from mjx_tasks.sim.perturbation import Perturbation
 from perturbations import cells as pcells
 from perturbations.reference import names, protocol, scoring
 from perturbations.reference.table import ReferenceTable, Task
@@ -69,22 +70,26 @@ def chunks(table: ReferenceTable, suites: Sequence[str], axes: Sequence[str] | N
 
 
 def _fill(full: Any, part: Any, sel: np.ndarray) -> Any:
-    """`full` (the identity tree of every world) with rows `sel` taken from `part` where `part` has the
-    leaf: a reference world sets what it fixes (e.g. a layout world its qpos_delta and flags) and keeps the
-    identity elsewhere."""
+    """`full` (the identity perturbation of every world) with rows `sel` taken from `part` where `part` has
+    the leaf: a reference world sets what it fixes (e.g. a layout world its qpos_delta and flags) and keeps
+    the identity elsewhere."""
+    if isinstance(full, Perturbation):
+        return dataclasses.replace(full, **{k: _fill(v, getattr(part, k), sel) for k, v in full.parts().items()
+                                            if getattr(part, k) is not None})
     if isinstance(full, dict):
         return {k: (_fill(v, part[k], sel) if k in part else v) for k, v in full.items()}
     return jnp.asarray(full).at[sel].set(jnp.asarray(part).astype(jnp.asarray(full).dtype))
 
 
-def chunk_perturbation(worlds: list[protocol.World], info: Any, axes: Sequence[str], num_worlds: int) -> dict:
+def chunk_perturbation(worlds: list[protocol.World], info: Any, axes: Sequence[str],
+                       num_worlds: int) -> Perturbation:
     """[num_worlds, ...] perturbation of a chunk: every axis of the scene, each world's own axis set from its
     World, padding worlds repeat the last one."""
     ws = list(worlds) + [worlds[-1]] * (num_worlds - len(worlds))
     pos = np.asarray([info.task_ids.index(w.task.base) for w in ws])
     eps = np.zeros(len(ws), np.int32)
     own = np.asarray([names.OUR_AXIS[w.task.axis] for w in ws])
-    merged: dict = {}
+    merged = Perturbation()
     for axis in axes:
         tree = pcells.cell(axis, jax.random.PRNGKey(0), 0, info, pos, eps, mode=MODES.get(axis))   # identity
         sel = np.flatnonzero(own == axis)
@@ -92,7 +97,7 @@ def chunk_perturbation(worlds: list[protocol.World], info: Any, axes: Sequence[s
             part = jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]),
                                 *[ws[i].perturbation for i in sel])
             tree = _fill(tree, part, sel)
-        merged = engine.merge_worlds(merged, tree, own == axis) if merged else tree
+        merged = engine.merge_worlds(merged, tree, own == axis)
     return merged
 
 

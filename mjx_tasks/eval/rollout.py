@@ -124,7 +124,7 @@ def batch_program(benv: BatchedEnv, policy: PolicySpec, max_steps: int,
                   record: tuple[int, ...] = ()) -> Callable[..., tuple[dict, dict | None]]:
     """The whole episode batch as one pure function (jit it, or map it over devices with `over_devices`):
 
-        (params, key, tasks [N], init_index [N], perturbation {.. [N, ...]}, extra {.. [N, ...]})
+        (params, key, tasks [N], init_index [N], perturbation Perturbation [N, ...], extra {.. [N, ...]})
             -> (summary {success, t, error, overflow, eef_pos: [N, ...]}, trace or None)
 
     reset -> lax.scan over policy queries: render -> (noise) -> policy -> `steps_per_query` x (controller ->

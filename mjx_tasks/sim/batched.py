@@ -18,6 +18,7 @@ import numpy as np
 
 from mjx_tasks.sim import predicates
 from mjx_tasks.sim.env import ACTION_DIM, LiberoEnv, State
+from mjx_tasks.sim.perturbation import Perturbation
 from mjx_tasks.sim.precision import full_f32
 from mjx_tasks.sim.render import Renderer
 
@@ -35,7 +36,7 @@ class BatchedEnv:
     def __init__(self, env: LiberoEnv, render: RenderConfig | None = RenderConfig(),
                  image_transform=None):
         """`image_transform(agentview [N, H, W, 3] uint8, params) -> uint8`, applied after rendering with each
-        world's `state.perturbation["image"]` when present (sensor-noise perturbations)."""
+        world's `state.perturbation.image` when set (sensor-noise perturbations)."""
         self.env, self.num_worlds = env, env.num_worlds
         self.render_config = render
         self.image_transform = image_transform
@@ -49,12 +50,13 @@ class BatchedEnv:
 
     @full_f32
     def reset(self, rng: jax.Array, tasks: jax.Array, init_index: jax.Array, render: bool = True,
-              perturbation: dict | None = None) -> State:
-        """`perturbation`: a pytree of per-world values (leading axis = worlds), or None."""
+              perturbation: Perturbation | None = None) -> State:
+        """`perturbation`: per-world values (every leaf with a leading world axis), or None (unperturbed)."""
         n = self.num_worlds
         tasks, init_index = jnp.broadcast_to(tasks, (n,)), jnp.broadcast_to(init_index, (n,))
         keys = jax.random.split(rng, n)
-        state = jax.vmap(self.env.reset)(keys, tasks, init_index, jnp.arange(n), perturbation or {})
+        state = jax.vmap(self.env.reset)(keys, tasks, init_index, jnp.arange(n),
+                                             Perturbation() if perturbation is None else perturbation)
         return self.with_images(state) if render else state
 
     @full_f32
@@ -89,13 +91,14 @@ class BatchedEnv:
         if self.renderer is None:
             raise ValueError("this BatchedEnv was built without a renderer (render=None)")
         model_fn = lambda args: self.env.world_model(*args)  # noqa: E731
-        images, data = self.renderer(model_fn, (state.task, state.perturbation.get("model")), state.data)
+        images, data = self.renderer(model_fn, (state.task, state.perturbation.model), state.data)
         obs = dict(state.obs)
         for i, name in enumerate(self.render_config.cameras):
             obs[name] = images[:, i]
-        if self.image_transform is not None and "image" in state.perturbation and "agentview" in obs:
+        image = state.perturbation.image
+        if self.image_transform is not None and image is not None and "agentview" in obs:
             # The frame (each world's step count) lets a transform draw anew per frame (noise's "redraw").
-            obs["agentview"] = self.image_transform(obs["agentview"], {**state.perturbation["image"], "frame": state.t})
+            obs["agentview"] = self.image_transform(obs["agentview"], {**image, "frame": state.t})
         return dataclasses.replace(state, data=data, obs=obs)
 
 

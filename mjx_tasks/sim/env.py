@@ -29,6 +29,7 @@ from mjx_tasks.assets.tasks import load_task
 from mjx_tasks.sim import arm as arm_lib
 from mjx_tasks.sim import controller as osc
 from mjx_tasks.sim import predicates
+from mjx_tasks.sim.perturbation import Perturbation
 from mjx_tasks.sim.precision import full_f32
 
 ACTION_DIM = 7
@@ -93,17 +94,9 @@ class State:
     osc_stale: jax.Array          # the controller still holds the state robosuite cached at env.reset()
     metrics: dict[str, jax.Array] = field(default_factory=dict)
     info: dict[str, Any] = field(default_factory=dict)
-    # Per-world perturbation (see PERTURBATION_KEYS); {} = the unperturbed env.
-    perturbation: dict[str, Any] = field(default_factory=dict)
-
-
-# What a perturbation may carry (perturbations/ builds them; the env only applies them):
-#   "model":      {MJX Model field name: this world's full value}, e.g. cam_pos [ncam, 3], light_diffuse,
-#                 geom_matid; applied on top of the task's fixture poses wherever the model is used;
-#   "qpos_delta": [nq] added to the init state's qpos at reset (robot start pose, object layout);
-#   "nullspace_target": [7] the OSC posture target (default: the robot's nominal init pose);
-#   anything else (image noise parameters, instruction index) is carried for the wrappers and policies.
-PERTURBATION_KEYS = ("model", "qpos_delta", "nullspace_target")
+    # This world's perturbation (mjx_tasks.sim.perturbation; perturbations/ builds them, the env only
+    # applies them); Perturbation() = the unperturbed env.
+    perturbation: Perturbation = field(default_factory=Perturbation)
 
 
 class LiberoEnv:
@@ -191,7 +184,7 @@ class LiberoEnv:
 
     def reset(self, rng: jax.Array, task: jax.Array | int | None = None,
               init_index: jax.Array | int | None = None, world: jax.Array | int = 0,
-              perturbation: dict[str, Any] | None = None) -> State:
+              perturbation: Perturbation | None = None) -> State:
         """Load fixed init state `init_index` of `task` (drawn from `rng` when not given), then settle."""
         k1, k2 = jax.random.split(rng)
         task = jax.random.randint(k1, (), 0, len(self.task_ids)) if task is None else jnp.asarray(task, jnp.int32)
@@ -203,25 +196,29 @@ class LiberoEnv:
 
     @full_f32
     def reset_to(self, flat_state: jax.Array, task, init_index, world=0,
-                 nullspace_target: jax.Array | None = None, perturbation: dict[str, Any] | None = None) -> State:
-        """Load a flattened [time, qpos, qvel] MuJoCo state as LIBERO's `set_init_state` does (no settling)."""
+                 nullspace_target: jax.Array | None = None, perturbation: Perturbation | None = None) -> State:
+        """Load a flattened [time, qpos, qvel] MuJoCo state as LIBERO's `set_init_state` does (no settling).
+        `nullspace_target`, when given, replaces the perturbation's."""
         m = self.mj_model
-        pert = dict(perturbation or {})
+        pert = Perturbation() if perturbation is None else perturbation
+        if not isinstance(pert, Perturbation):
+            raise TypeError(f"perturbation must be a sim.perturbation.Perturbation, not {type(pert).__name__}")
         if nullspace_target is not None:
-            pert["nullspace_target"] = nullspace_target
+            pert = dataclasses.replace(pert, nullspace_target=nullspace_target)
         flat = jnp.asarray(flat_state, jnp.float32)
         qpos = flat[1:1 + m.nq]
-        if "qpos_delta" in pert:
-            qpos = qpos + jnp.asarray(pert["qpos_delta"], jnp.float32)
+        if pert.qpos_delta is not None:
+            qpos = qpos + jnp.asarray(pert.qpos_delta, jnp.float32)
         data = self._template.replace(
             time=flat[0], qpos=qpos, qvel=flat[1 + m.nq:1 + m.nq + m.nv],
             ctrl=jnp.zeros(m.nu), act=jnp.zeros(m.na), qacc_warmstart=jnp.zeros(m.nv),
             qfrc_applied=jnp.zeros(m.nv), xfrc_applied=jnp.zeros((m.nbody, 6)),
             geom_xpos=jnp.asarray(self._geom_xpos)[task], geom_xmat=jnp.asarray(self._geom_xmat)[task])
-        data = mjx.forward(self.world_model(jnp.asarray(task, jnp.int32), pert.get("model")), data)
+        data = mjx.forward(self.world_model(jnp.asarray(task, jnp.int32), pert.model), data)
         q = data.qpos[self.arm.qpos_adr]
         cstate = osc.initial_state(self.osc, q)._replace(goal_rot=self._cache_goal_rot(pert))
-        target = jnp.asarray(pert.get("nullspace_target", self.init_qpos_nominal), jnp.float32)
+        target = jnp.asarray(self.init_qpos_nominal if pert.nullspace_target is None else pert.nullspace_target,
+                             jnp.float32)
         zero, false = jnp.zeros((), jnp.float32), jnp.zeros((), bool)
         metrics = {"atoms": jnp.zeros(self.goals.kind.shape[1], bool), "nan_qpos": false,
                    "overflow": jnp.zeros((), jnp.int32)}
@@ -260,17 +257,17 @@ class LiberoEnv:
         fields.update(overrides or {})
         return self.mx.tree_replace(fields)
 
-    def _cache_pose(self, pert: dict[str, Any]) -> jax.Array:
+    def _cache_pose(self, pert: Perturbation) -> jax.Array:
         """Arm + finger pose robosuite's controller cached at env.reset(): the robot's init pose, which a
-        robot-init perturbation moves (its "reset_qpos", perturbations/init.py)."""
+        robot-init perturbation moves (its `reset_qpos`, perturbations/init.py)."""
         q = jnp.asarray(self._q_nominal, jnp.float32)
-        return q.at[:7].set(jnp.asarray(pert["reset_qpos"], jnp.float32)) if "reset_qpos" in pert else q
+        return q if pert.reset_qpos is None else q.at[:7].set(jnp.asarray(pert.reset_qpos, jnp.float32))
 
-    def _cache_goal_rot(self, pert: dict[str, Any]) -> jax.Array:
+    def _cache_goal_rot(self, pert: Perturbation) -> jax.Array:
         """The OSC orientation goal at the cached pose (the precomputed nominal one where it is nominal, so
         an unmoved pose stays bit for bit the unperturbed env)."""
         nominal = jnp.asarray(self._reset_goal_rot, jnp.float32)
-        if "reset_qpos" not in pert:
+        if pert.reset_qpos is None:
             return nominal
         q = self._cache_pose(pert)
         moved = arm_lib.site_frame(self.arm, q)[1].astype(jnp.float32)
@@ -287,7 +284,7 @@ class LiberoEnv:
         # pose, at rest) and `set_init_state` does not refresh that cache, so the first control step
         # after loading a state sets its goal, and runs its first substep, from the cached state.
         q_nominal = self._cache_pose(state.perturbation)
-        mx = self.world_model(state.task, state.perturbation.get("model"))
+        mx = self.world_model(state.task, state.perturbation.model)
         q = state.data.qpos[self.arm.qpos_adr]
         cstate = osc.set_goal(self.osc, state.osc, jnp.where(state.osc_stale, q_nominal, q), action)
 

@@ -9,7 +9,7 @@
         state = benv.reset(rng, b.positions, b.init_index, perturbation=stack(ws))
         prompts = [w.instruction for w in ws]
 
-A `World` is one reference task run as one episode: `perturbation` is the env pytree `cells.cell` gives one
+A `World` is one reference task run as one episode: `perturbation` is the Perturbation `cells.cell` gives one
 world (no strings in it, so it stacks, vmaps and goes through `cells.combine`), `instruction` the text the
 policy gets, `provenance` what is the reference's and what is ours ({"source": "reference" | "partial" |
 "ours", "notes": [...]}, JSON-ready). Each axis, with the reference's parameters (table.py's fields):
@@ -37,6 +37,7 @@ its asset pack or its per-frame noise; those draws are fixed by (suite, task ind
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import zlib
@@ -48,6 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_tasks.assets import paths, scene_distractors
+from mjx_tasks.sim.perturbation import Perturbation
 from perturbations import background, camera, cells, init, light, noise
 from perturbations.base import SceneInfo
 from perturbations.layout_geometry import rect_distance, tables
@@ -179,7 +181,7 @@ def plan(table: ReferenceTable, suites: Sequence[str] | None = None,
 @dataclass(frozen=True, eq=False)
 class World:
     task: Task
-    perturbation: dict                 # env pytree of one world (cells.cell's per-world structure)
+    perturbation: Perturbation         # one world's (cells.cell's per-world structure)
     instruction: str
     provenance: dict[str, Any]
 
@@ -212,27 +214,27 @@ def reference_pose(pos, quat, view: CameraView) -> tuple[np.ndarray, np.ndarray]
     return p, q / np.linalg.norm(q)                 # MuJoCo normalises the set quaternion at compile
 
 
-def _camera(task: Task, scene: SceneInfo) -> dict:
+def _camera(task: Task, scene: SceneInfo) -> Perturbation:
     c = camera.camera_id(scene.mj_model)
     pos, quat = reference_pose(scene.mj_model.cam_pos[c], scene.mj_model.cam_quat[c], task.camera)
-    model = camera.identity(scene)["model"]
-    return {"model": {"cam_pos": model["cam_pos"].at[c].set(jnp.asarray(pos, jnp.float32)),
-                      "cam_quat": model["cam_quat"].at[c].set(jnp.asarray(quat, jnp.float32))}}
+    model = camera.identity(scene).model
+    return Perturbation(model={"cam_pos": model["cam_pos"].at[c].set(jnp.asarray(pos, jnp.float32)),
+                               "cam_quat": model["cam_quat"].at[c].set(jnp.asarray(quat, jnp.float32))})
 
 
-def _robot(task: Task, scene: SceneInfo) -> dict:
+def _robot(task: Task, scene: SceneInfo) -> Perturbation:
     if task.robot_qpos is None or len(task.robot_qpos) != 7:
         raise ValueError(f"{task.name}: no 7-joint robot variant qpos in the table")
     q = jnp.asarray(task.robot_qpos, jnp.float32)
     # init's reference-mode structure with the variant's pose where the axis would put nominal + r u
-    return {**init.axis("reference").identity(scene), "nullspace_target": q, "reset_qpos": q}
+    return dataclasses.replace(init.axis("reference").identity(scene), nullspace_target=q, reset_qpos=q)
 
 
-def _noise(task: Task, seed: int) -> dict:
+def _noise(task: Task, seed: int) -> Perturbation:
     kind = noise.CORRUPTIONS.index(names.noise_kind(task.noise))
     seed32 = jax.random.bits(task_key(task, seed), (), jnp.uint32)
-    return {"image": {"kind": jnp.int32(kind), "severity": jnp.int32(names.noise_severity(task.noise)),
-                      "seed": seed32, "redraw": jnp.int32(1)}}      # drawn again every frame, as the reference
+    return Perturbation(image={"kind": jnp.int32(kind), "severity": jnp.int32(names.noise_severity(task.noise)),
+                               "seed": seed32, "redraw": jnp.int32(1)})   # drawn again every frame, as the reference
 
 
 def _objects(scene: SceneInfo) -> dict[str, int]:
@@ -261,7 +263,7 @@ def _gaps(scene: SceneInfo, pos: int, points: np.ndarray, radii: np.ndarray, oth
     return fixture, pair
 
 
-def _shift(task: Task, base: BaseTask, scene: SceneInfo, pos: int) -> tuple[dict, dict]:
+def _shift(task: Task, base: BaseTask, scene: SceneInfo, pos: int) -> tuple[Perturbation, dict]:
     tb = tables(scene)
     offsets, index = task.layout.offset_map(), _objects(scene)
     shift, own = np.zeros((len(tb.obj_names), 2)), np.zeros(len(tb.obj_names), bool)
@@ -303,8 +305,8 @@ def _shift(task: Task, base: BaseTask, scene: SceneInfo, pos: int) -> tuple[dict
         prov.update(source="partial", fixtures_not_moved=sorted(fixtures))
         notes.append(f"ours: fixtures stay (the reference moves {', '.join(sorted(fixtures))}"
                      + (f"; objects on fixtures stay too: {', '.join(on_fixtures)}" if on_fixtures else "") + ")")
-    pert = {"qpos_delta": jnp.asarray(delta, jnp.float32),
-            "layout": {"shifted": jnp.asarray(moved), "placed": jnp.zeros(len(tb.d_names), bool)}}
+    pert = Perturbation(qpos_delta=jnp.asarray(delta, jnp.float32),
+                        layout={"shifted": jnp.asarray(moved), "placed": jnp.zeros(len(tb.d_names), bool)})
     return pert, {**prov, "notes": notes}
 
 
@@ -313,7 +315,7 @@ def workspace_xy(problem: str) -> tuple[float, float]:
     return next((xy for p, xy in WORKSPACE_XY.items() if problem.startswith(p)), (0.0, 0.0))
 
 
-def _add(task: Task, base: BaseTask, scene: SceneInfo, pos: int) -> tuple[dict, dict]:
+def _add(task: Task, base: BaseTask, scene: SceneInfo, pos: int) -> tuple[Perturbation, dict]:
     tb = tables(scene)
     added, nd = task.layout.added, len(tb.d_names)
     if len(added) > nd:
@@ -345,8 +347,8 @@ def _add(task: Task, base: BaseTask, scene: SceneInfo, pos: int) -> tuple[dict, 
         prov["overlaps"] = blocked
         notes.append(f"ours: at the reference's points, {', '.join(blocked)} overlap a fixture or object of init "
                      f"state 0 by over {OVERLAP_TOL * 100:.0f} cm (footprint circles)")
-    pert = {"qpos_delta": jnp.asarray(delta, jnp.float32),
-            "layout": {"shifted": jnp.zeros(len(tb.obj_names), bool), "placed": jnp.asarray(placed)}}
+    pert = Perturbation(qpos_delta=jnp.asarray(delta, jnp.float32),
+                        layout={"shifted": jnp.zeros(len(tb.obj_names), bool), "placed": jnp.asarray(placed)})
     return pert, {**prov, "notes": notes}
 
 
@@ -383,7 +385,7 @@ def world_perturbation(task: Task, scene: SceneInfo, table: ReferenceTable | Non
         prov["notes"] = ["the corruption's random draws are ours, one per frame as the reference's (seeded by "
                          "the task and the frame)"]
     elif task.axis == "language":
-        pert = {}
+        pert = Perturbation()
     elif task.axis in ("light", "background"):
         level, notes = _ours_level(task)
         pert = _sampler(task.axis, level, scene)(task_key(task, seed))
@@ -412,7 +414,7 @@ def worlds(batch: Batch, scene: SceneInfo, table: ReferenceTable | None = None, 
     return [world_perturbation(t, scene, table, instructions=instructions, seed=seed) for t in batch.tasks]
 
 
-def stack(ws: Sequence[World]) -> dict:
+def stack(ws: Sequence[World]) -> Perturbation:
     """The worlds' perturbations with a leading world axis: BatchedEnv.reset's `perturbation`."""
     if not ws:
         raise ValueError("no worlds to stack")

@@ -69,13 +69,13 @@ def test_chunks_put_every_axis_of_a_scene_in_one_structure(table_path):
             axis = names.OUR_AXIS[w.task.axis]
             for key, value in jax.tree_util.tree_flatten_with_path(w.perturbation)[0]:
                 got = pert
-                for k in key:
-                    got = got[k.key]
+                for k in key:                # a Perturbation's field, then dict keys
+                    got = getattr(got, k.name) if isinstance(k, jax.tree_util.GetAttrKey) else got[k.key]
                 np.testing.assert_allclose(np.asarray(got)[i], np.asarray(value), err_msg=f"{w.task.name} {key}")
             if axis != "noise":
-                assert int(np.asarray(pert["image"]["kind"])[i]) == 0
+                assert int(np.asarray(pert.image["kind"])[i]) == 0
             if axis != "init":
-                assert not np.any(np.asarray(pert["qpos_delta"])[i])
+                assert not np.any(np.asarray(pert.qpos_delta)[i])
     assert len(structures) == 1                                          # one program per scene
 
 

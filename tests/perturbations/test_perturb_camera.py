@@ -113,17 +113,17 @@ def test_determinism_levels_and_bad_input(sim_scene):
     cell = jax.jit(lambda key: base.batch(camera, key, 3, si, tasks, eps))
     b1, b2 = cell(k), cell(jax.random.PRNGKey(3))
     jax.tree.map(np.testing.assert_array_equal, b1, b2)
-    assert not np.array_equal(b1["model"]["cam_pos"][0], b1["model"]["cam_pos"][2])   # another episode, another view
+    assert not np.array_equal(b1.model["cam_pos"][0], b1.model["cam_pos"][2])   # another episode, another view
     m, c = si.mj_model, camera.camera_id(si.mj_model)
     others = np.arange(m.ncam) != c
     for p in (a, b1):
-        pos, quat = np.asarray(p["model"]["cam_pos"]), np.asarray(p["model"]["cam_quat"])
+        pos, quat = np.asarray(p.model["cam_pos"]), np.asarray(p.model["cam_quat"])
         np.testing.assert_array_equal(pos[..., others, :], np.broadcast_to(m.cam_pos[others].astype(np.float32),
                                                                           pos[..., others, :].shape))
         np.testing.assert_array_equal(quat[..., others, :], np.broadcast_to(m.cam_quat[others].astype(np.float32),
                                                                             quat[..., others, :].shape))
     zero = camera.sample(k, 0, si)
-    np.testing.assert_array_equal(zero["model"]["cam_pos"], m.cam_pos.astype(np.float32))
+    np.testing.assert_array_equal(zero.model["cam_pos"], m.cam_pos.astype(np.float32))
     with pytest.raises(ValueError, match="level"):
         camera.sample(k, 6, si)
     bad = mujoco.MjModel.from_xml_string("<mujoco><worldbody><camera name='other'/></worldbody></mujoco>")
@@ -186,8 +186,8 @@ def test_only_the_agentview_of_the_perturbed_world_changes(sim):
     np.testing.assert_array_equal(np.asarray(s.obs["wrist"]), np.asarray(sim.plain.obs["wrist"]))
     np.testing.assert_array_equal(np.asarray(s.data.qpos), np.asarray(sim.plain.data.qpos))   # physics untouched
     # The env's kinematics placed the camera where the perturbation says.
-    np.testing.assert_allclose(np.asarray(s.data.cam_xpos[1, c]), np.asarray(moved["model"]["cam_pos"][c]), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(s.data.cam_xpos[1, c]), np.asarray(moved.model["cam_pos"][c]), atol=1e-5)
     want = np.zeros(9)
-    mujoco.mju_quat2Mat(want, np.asarray(moved["model"]["cam_quat"][c], np.float64))
+    mujoco.mju_quat2Mat(want, np.asarray(moved.model["cam_quat"][c], np.float64))
     np.testing.assert_allclose(np.asarray(s.data.cam_xmat[1, c]).reshape(9), want, atol=1e-5)
     np.testing.assert_allclose(np.asarray(s.data.cam_xpos[0, c]), sim.env.mj_model.cam_pos[c], atol=1e-5)

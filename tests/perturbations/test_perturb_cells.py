@@ -9,7 +9,6 @@ import pytest
 
 from mjx_tasks.assets import scene as scene_lib
 from mjx_tasks.assets.tasks import scene_info_from_cache
-from mjx_tasks.sim.env import PERTURBATION_KEYS
 from perturbations import base, cells, language, layout, noise
 
 SUITE = "libero_spatial"
@@ -74,7 +73,7 @@ def test_level_zero_is_the_identity_and_cells_are_deterministic(grid_scene, axis
     obj = cells.axis_object(axis)
     ident = obj.identity(grid_scene)
     if hasattr(obj, "resolve"):   # level 0 resolves to no change at all
-        assert not np.any(np.asarray(zero["qpos_delta"]))
+        assert not np.any(np.asarray(zero.qpos_delta))
     else:
         for w in range(len(tasks)):
             assert _equal(jax.tree.map(lambda x: x[w], zero), ident)
@@ -84,7 +83,7 @@ def test_level_zero_is_the_identity_and_cells_are_deterministic(grid_scene, axis
     c = cells.cell(axis, jax.random.PRNGKey(4), 4, grid_scene, tasks, eps)
     assert not _equal(a, c)                                                # the seed does
     assert jax.tree.structure(a) == jax.tree.structure(zero)               # one compiled reset per grid
-    assert set(a) & set(PERTURBATION_KEYS) or set(a) & {"image", "instruction"}
+    assert a.parts()                                                       # the axis sets some part
 
 
 def test_worlds_are_keyed_by_suite_task_not_env_position():
@@ -107,30 +106,30 @@ def test_init_cells_are_resolved_against_the_worlds_start_state(grid_scene):
     adr = grid_scene.arm_qpos_adr
     for mode in ("true", "reference"):
         p = cells.cell("init", jax.random.PRNGKey(0), 5, grid_scene, tasks, eps, mode=mode)
-        target = np.asarray(p["nullspace_target"])
+        target = np.asarray(p.nullspace_target)
         np.testing.assert_allclose(np.linalg.norm(target - grid_scene.nominal_arm_qpos, axis=1), 0.5, atol=1e-5)
-        start = states[tasks, cells.init_index(grid_scene, eps), 1:1 + grid_scene.mj_model.nq] + np.asarray(p["qpos_delta"])
+        start = states[tasks, cells.init_index(grid_scene, eps), 1:1 + grid_scene.mj_model.nq] + np.asarray(p.qpos_delta)
         if mode == "true":
             np.testing.assert_allclose(start[:, adr], target, atol=1e-6)    # the arm starts at the target
         else:
-            assert not np.any(np.asarray(p["qpos_delta"]))                    # only the controller moves
-        assert not np.any(np.delete(np.asarray(p["qpos_delta"]), adr, axis=1))
+            assert not np.any(np.asarray(p.qpos_delta))                    # only the controller moves
+        assert not np.any(np.delete(np.asarray(p.qpos_delta), adr, axis=1))
     with pytest.raises(ValueError, match="init_states"):
         cells.cell("init", jax.random.PRNGKey(0), 2, grid_scene, tasks, eps, init_states=np.zeros((3, 5)))
 
 
 def test_layout_cells_shift_objects_and_place_distractors(grid_scene):
     p = cells.cell("layout", jax.random.PRNGKey(2), 3, grid_scene, [0, 1], [0, 1], mode="both")
-    assert np.asarray(p["layout"]["placed"]).sum(axis=1).tolist() == [layout.COUNT[3]] * 2
-    assert np.asarray(p["layout"]["shifted"]).any(axis=1).all()
+    assert np.asarray(p.layout["placed"]).sum(axis=1).tolist() == [layout.COUNT[3]] * 2
+    assert np.asarray(p.layout["shifted"]).any(axis=1).all()
     one = cells.cell("layout", jax.random.PRNGKey(2), 3, grid_scene, [0, 1] * 4, list(range(8)))   # default: either
-    placed, shifted = np.asarray(one["layout"]["placed"]).any(axis=1), np.asarray(one["layout"]["shifted"]).any(axis=1)
+    placed, shifted = np.asarray(one.layout["placed"]).any(axis=1), np.asarray(one.layout["shifted"]).any(axis=1)
     assert not np.any(placed & shifted) and np.all(placed | shifted)
     plain = _scene_info((0, 1))
     with pytest.raises(ValueError, match="distractors"):
         cells.cell("layout", jax.random.PRNGKey(2), 3, plain, [0], [0])
     shift = cells.cell("layout", jax.random.PRNGKey(2), 3, plain, [0], [0], mode="shift")
-    assert 0 < np.abs(np.asarray(shift["qpos_delta"])).max() <= layout.shift_radius("libero_spatial", 3) + 1e-6
+    assert 0 < np.abs(np.asarray(shift.qpos_delta)).max() <= layout.shift_radius("libero_spatial", 3) + 1e-6
 
 
 def test_instructions_are_rewritten_only_by_the_language_axis(grid_scene):
@@ -141,13 +140,13 @@ def test_instructions_are_rewritten_only_by_the_language_axis(grid_scene):
     assert cells.instructions(None, grid_scene, tasks) == [grid_scene.instructions[t] for t in tasks]
     p = cells.cell("language", jax.random.PRNGKey(1), 5, grid_scene, tasks, eps)
     texts = cells.instructions(p, grid_scene, tasks)
-    for t, x, i in zip(tasks, texts, np.asarray(p["instruction"])):
+    for t, x, i in zip(tasks, texts, np.asarray(p.instruction)):
         assert x != grid_scene.instructions[t] and language.level_of(int(i)) == 5
         assert x in language.pool(SUITE, t)
     zero = cells.cell("language", jax.random.PRNGKey(1), 0, grid_scene, tasks, eps)
     assert cells.instructions(zero, grid_scene, tasks) == [grid_scene.instructions[t] for t in tasks]
     summary = cells.describe(p)
-    assert [s["instruction_index"] for s in summary] == np.asarray(p["instruction"]).tolist()
+    assert [s["instruction_index"] for s in summary] == np.asarray(p.instruction).tolist()
 
 
 def test_bad_worlds_are_rejected(grid_scene):
@@ -165,11 +164,11 @@ def test_combine_applies_several_axes_to_the_same_worlds(grid_scene):
     tasks, eps, key = [0, 1], [2, 3], jax.random.PRNGKey(5)
     parts = {a: cells.cell(a, key, 2, grid_scene, tasks, eps) for a in ("camera", "light", "init", "layout", "noise")}
     both = cells.combine(list(parts.values()))
-    assert _equal(both["model"]["cam_pos"], parts["camera"]["model"]["cam_pos"])
-    assert _equal(both["model"]["light_dir"], parts["light"]["model"]["light_dir"])
-    np.testing.assert_array_equal(np.asarray(both["qpos_delta"]),
-                                  np.asarray(parts["init"]["qpos_delta"]) + np.asarray(parts["layout"]["qpos_delta"]))
-    assert _equal(both["image"], parts["noise"]["image"]) and _equal(both["layout"], parts["layout"]["layout"])
+    assert _equal(both.model["cam_pos"], parts["camera"].model["cam_pos"])
+    assert _equal(both.model["light_dir"], parts["light"].model["light_dir"])
+    np.testing.assert_array_equal(np.asarray(both.qpos_delta),
+                                  np.asarray(parts["init"].qpos_delta) + np.asarray(parts["layout"].qpos_delta))
+    assert _equal(both.image, parts["noise"].image) and _equal(both.layout, parts["layout"].layout)
     with pytest.raises(ValueError, match="cam_pos"):
         cells.combine([parts["camera"], parts["camera"]])
     with pytest.raises(ValueError, match="'image'"):

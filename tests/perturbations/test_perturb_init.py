@@ -6,6 +6,8 @@ One 2-world libero_spatial env; the MJX-warp reset (10 settle steps) compiles tw
 and the perturbation structure, which every level and both modes share)."""
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -13,6 +15,7 @@ import numpy as np
 import pytest
 
 from mjx_tasks.sim.env import EnvConfig, LiberoEnv
+from mjx_tasks.sim.perturbation import Perturbation
 from perturbations import base, init
 
 TASKS, INITS = jnp.array([0, 1]), jnp.array([0, 3])
@@ -36,7 +39,7 @@ def sim(env):
     reset = jax.jit(lambda p: jax.vmap(env.reset)(keys, TASKS, INITS, jnp.arange(2), p))
     load = jax.jit(lambda p: jax.vmap(lambda f, t, i, w, q: env.reset_to(f, t, i, w, perturbation=q))(
         flat, TASKS, INITS, jnp.arange(2), p))
-    return {"reset": reset, "load": load, "flat": flat, "base": reset({})}
+    return {"reset": reset, "load": load, "flat": flat, "base": reset(Perturbation())}
 
 
 @pytest.fixture(scope="module")
@@ -61,21 +64,21 @@ def test_offsets_have_the_level_radius(scene, env):
         for k in range(20):
             p = init.sample(jax.random.PRNGKey(k), level, scene)
             q = init.sample(jax.random.PRNGKey(k), level, scene)
-            np.testing.assert_array_equal(np.asarray(p["nullspace_target"]), np.asarray(q["nullspace_target"]))
-            np.testing.assert_array_equal(np.asarray(p["reset_qpos"]), np.asarray(p["nullspace_target"]))
-            off = np.asarray(p["nullspace_target"]) - nominal
+            np.testing.assert_array_equal(np.asarray(p.nullspace_target), np.asarray(q.nullspace_target))
+            np.testing.assert_array_equal(np.asarray(p.reset_qpos), np.asarray(p.nullspace_target))
+            off = np.asarray(p.nullspace_target) - nominal
             assert abs(np.linalg.norm(off) - init.RADII[level]) < 2e-6
-            assert np.all(np.asarray(p["nullspace_target"]) > lo) and np.all(np.asarray(p["nullspace_target"]) < hi)
-            delta = np.asarray(p["qpos_delta"])
+            assert np.all(np.asarray(p.nullspace_target) > lo) and np.all(np.asarray(p.nullspace_target) < hi)
+            delta = np.asarray(p.qpos_delta)
             np.testing.assert_allclose(delta[adr], off, atol=1e-6)
             assert not np.any(np.delete(delta, adr))            # nothing but the arm
             dirs.append(off / np.linalg.norm(off))
         assert np.min(np.linalg.norm(np.diff(dirs, axis=0), axis=1)) > 1e-3   # keys give other directions
     ident = init.identity(scene)
-    assert not np.any(np.asarray(ident["qpos_delta"]))
-    np.testing.assert_array_equal(np.asarray(ident["nullspace_target"]), nominal)
+    assert not np.any(np.asarray(ident.qpos_delta))
+    np.testing.assert_array_equal(np.asarray(ident.nullspace_target), nominal)
     ref = init.axis("reference").sample(jax.random.PRNGKey(3), 4, scene)
-    assert not np.any(np.asarray(ref["qpos_delta"]))
+    assert not np.any(np.asarray(ref.qpos_delta))
     with pytest.raises(ValueError, match="level"):
         init.sample(jax.random.PRNGKey(0), 9, scene)
     with pytest.raises(ValueError, match="mode"):
@@ -94,7 +97,7 @@ def test_level_zero_is_the_unperturbed_env_bit_for_bit(scene, env, sim):
 
 def test_true_mode_starts_the_arm_exactly_r_from_nominal(scene, env, sim, true5):
     pert, settled = true5
-    target = np.asarray(pert["nullspace_target"])
+    target = np.asarray(pert.nullspace_target)
     adr = np.asarray(scene.arm_qpos_adr)
     loaded = sim["load"](pert)
     q = np.asarray(loaded.data.qpos)
@@ -118,9 +121,9 @@ def test_true_mode_holds_the_start_pose_through_settling(scene, env, sim, true5)
     turn the hand back toward the nominal orientation."""
     pert, settled = true5
     adr = np.asarray(scene.arm_qpos_adr)
-    drift = np.linalg.norm(np.asarray(settled.data.qpos)[:, adr] - np.asarray(pert["nullspace_target"]), axis=1)
+    drift = np.linalg.norm(np.asarray(settled.data.qpos)[:, adr] - np.asarray(pert.nullspace_target), axis=1)
     print(f"true mode, r = 0.5: arm drift during settling {drift} rad")
-    probe = dict(pert, reset_qpos=pert["reset_qpos"] + 0.2)
+    probe = dataclasses.replace(pert, reset_qpos=pert.reset_qpos + 0.2)
     if np.allclose(np.asarray(sim["load"](probe).osc.goal_rot), np.asarray(sim["load"](pert).osc.goal_rot)):
         pytest.xfail(f"mjx_tasks.sim.env ignores reset_qpos: the arm drifts {np.round(drift, 3)} rad while settling")
     assert np.all(drift < 1e-2), drift
@@ -136,12 +139,12 @@ def test_a_controller_built_at_the_start_pose_holds_it(scene, env):
     for k, (task, e) in enumerate([(0, 0), (1, 3)]):
         flat = env.init_states[task, e]
         p = init.resolve(init.sample(jax.random.PRNGKey(40 + k), 5, scene), scene, task, flat)
-        robot = dict(env.robot, init_qpos=np.asarray(p["reset_qpos"], np.float64).tolist())
+        robot = dict(env.robot, init_qpos=np.asarray(p.reset_qpos, np.float64).tolist())
         runs = {}
-        moved_start = flat + np.r_[0, np.asarray(p["qpos_delta"], np.float64), np.zeros(env.mj_model.nv)]
+        moved_start = flat + np.r_[0, np.asarray(p.qpos_delta, np.float64), np.zeros(env.mj_model.nv)]
         for name, start in [("true", moved_start), ("reference", flat)]:
             cpu = cpu_reference.CpuOSCEnv(env.mj_model, robot, env.specs[task].get("fixture_poses"))
-            cpu.reset_to(start, nullspace_target=np.asarray(p["nullspace_target"], np.float64))
+            cpu.reset_to(start, nullspace_target=np.asarray(p.nullspace_target, np.float64))
             for _ in range(env.config.settle_steps):
                 cpu.step(np.asarray(SETTLE_ACTION))
             runs[name] = cpu.qpos[adr]
@@ -149,7 +152,7 @@ def test_a_controller_built_at_the_start_pose_holds_it(scene, env):
         plain.reset_to(flat)
         for _ in range(env.config.settle_steps):
             plain.step(np.asarray(SETTLE_ACTION))
-        assert np.linalg.norm(runs["true"] - np.asarray(p["reset_qpos"])) < 1e-3
+        assert np.linalg.norm(runs["true"] - np.asarray(p.reset_qpos)) < 1e-3
         moved = np.linalg.norm(runs["reference"] - plain.qpos[adr])
         assert 0.1 < moved < 0.5, moved
 
@@ -164,7 +167,7 @@ def test_true_start_pose_does_not_touch_the_scene(scene, env):
     for k in range(40):
         task, e = k % 2, (7 * k) % env.num_init_states
         p = init.resolve(init.sample(jax.random.PRNGKey(100 + k), 5, scene), scene, task, env.init_states[task, e])
-        d.qpos[:] = env.init_states[task, e, 1:1 + m.nq] + np.asarray(p["qpos_delta"], np.float64)
+        d.qpos[:] = env.init_states[task, e, 1:1 + m.nq] + np.asarray(p.qpos_delta, np.float64)
         mujoco.mj_forward(m, d)
         assert abs(np.linalg.norm(d.qpos[adr] - scene.nominal_arm_qpos) - 0.5) < 1e-5
         for c in d.contact[:d.ncon]:
@@ -177,8 +180,8 @@ def test_true_start_pose_does_not_touch_the_scene(scene, env):
 def test_reference_mode_keeps_the_stored_arm_and_moves_the_controller_targets(scene, env, sim):
     ref, true = init.axis("reference"), init.axis("true")
     pert = _cell(ref, scene, env, 5)
-    np.testing.assert_array_equal(np.asarray(pert["nullspace_target"]),
-                                  np.asarray(_cell(true, scene, env, 5)["nullspace_target"]))
+    np.testing.assert_array_equal(np.asarray(pert.nullspace_target),
+                                  np.asarray(_cell(true, scene, env, 5).nullspace_target))
     loaded = sim["load"](pert)
     stored = np.asarray(sim["flat"])[:, 1:1 + env.mj_model.nq].astype(np.float32)
     np.testing.assert_array_equal(np.asarray(loaded.data.qpos), stored)
@@ -204,10 +207,10 @@ def test_the_env_settles_as_robosuite_with_the_controller_built_at_the_start_pos
     adr = np.asarray(scene.arm_qpos_adr)
     for w in range(2):
         p = jax.tree.map(lambda x: np.asarray(x[w], np.float64), pert)
-        robot = dict(env.robot, init_qpos=p["reset_qpos"].tolist())
+        robot = dict(env.robot, init_qpos=p.reset_qpos.tolist())
         cpu = cpu_reference.CpuOSCEnv(env.mj_model, robot, env.specs[int(TASKS[w])].get("fixture_poses"))
         flat = np.asarray(sim["flat"][w], np.float64)
-        cpu.reset_to(flat + np.r_[0, p["qpos_delta"], np.zeros(env.mj_model.nv)], nullspace_target=p["nullspace_target"])
+        cpu.reset_to(flat + np.r_[0, p.qpos_delta, np.zeros(env.mj_model.nv)], nullspace_target=p.nullspace_target)
         for _ in range(env.config.settle_steps):
             cpu.step(np.asarray(SETTLE_ACTION))
         err = np.abs(np.asarray(settled.data.qpos)[w, adr] - cpu.qpos[adr]).max()

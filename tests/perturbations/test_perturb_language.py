@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 
 from mjx_tasks.assets import paths
-from mjx_tasks.sim.env import PERTURBATION_KEYS
 from perturbations import base, language
 
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
@@ -116,20 +115,20 @@ def test_sample_is_deterministic_and_level_zero_is_the_original():
     key = jax.random.PRNGKey(7)
     for level in range(1, 6):
         a = language.sample(key, level, scene)
-        assert int(a["instruction"]) == int(language.sample(key, level, scene)["instruction"])
-        assert language.level_of(int(a["instruction"])) == level
-        drawn = {int(language.sample(jax.random.PRNGKey(k), level, scene)["instruction"]) for k in range(40)}
+        assert int(a.instruction) == int(language.sample(key, level, scene).instruction)
+        assert language.level_of(int(a.instruction)) == level
+        drawn = {int(language.sample(jax.random.PRNGKey(k), level, scene).instruction) for k in range(40)}
         assert len(drawn) >= P // 2, drawn                       # keys spread over the pool
-    assert set(language.identity(scene)) == {"instruction"} and not set(PERTURBATION_KEYS) & set(a)
+    assert set(language.identity(scene).parts()) == {"instruction"} and set(a.parts()) == {"instruction"}
     for t in range(2):
         assert language.text(scene, t, 0) == scene.instructions[t]
-        assert language.text(scene, t, int(a["instruction"])) != scene.instructions[t]
+        assert language.text(scene, t, int(a.instruction)) != scene.instructions[t]
     # A cell: the same (task, episode) gets the same rewrite whatever the batch order; level 0 = original.
     tasks, eps = jnp.array([0, 1, 0, 1]), jnp.array([0, 0, 5, 5])
-    one = base.batch(language, key, 4, scene, tasks, eps)["instruction"]
-    two = base.batch(language, key, 4, scene, tasks[::-1], eps[::-1])["instruction"]
+    one = base.batch(language, key, 4, scene, tasks, eps).instruction
+    two = base.batch(language, key, 4, scene, tasks[::-1], eps[::-1]).instruction
     np.testing.assert_array_equal(np.asarray(one), np.asarray(two)[::-1])
-    zero = base.batch(language, key, 0, scene, tasks, eps)["instruction"]
+    zero = base.batch(language, key, 0, scene, tasks, eps).instruction
     assert language.texts(scene, tasks, zero) == [scene.instructions[int(t)] for t in tasks]
 
 

@@ -17,6 +17,7 @@ from mjx_tasks.assets import paths, scene as scene_lib, scene_distractors
 from mjx_tasks.assets.suites import SETTLE_ACTION
 from mjx_tasks.assets.tasks import scene_info_from_cache
 from mjx_tasks.sim import cpu_reference
+from mjx_tasks.sim.perturbation import Perturbation
 from perturbations import base, layout
 from perturbations.layout_geometry import tables
 
@@ -109,14 +110,14 @@ def test_level_zero_is_the_identity_and_keys_are_deterministic(scene, states, re
     flat = jnp.asarray(states[np.arange(len(TASKS)), np.asarray(eps)], jnp.float32)
     res = jax.jit(jax.vmap(lambda p, t, s: layout.resolve(p, scene, t, s)))
     zero = res(base.batch(layout, jax.random.PRNGKey(1), 0, scene, tasks, eps), tasks, flat)
-    assert not np.any(np.asarray(zero["qpos_delta"]))
-    assert not np.any(np.asarray(zero["layout"]["shifted"])) and not np.any(np.asarray(zero["layout"]["placed"]))
-    a = res(base.batch(layout, jax.random.PRNGKey(1), 4, scene, tasks, eps), tasks, flat)["qpos_delta"]
-    b = res(base.batch(layout, jax.random.PRNGKey(1), 4, scene, tasks, eps), tasks, flat)["qpos_delta"]
-    c = res(base.batch(layout, jax.random.PRNGKey(2), 4, scene, tasks, eps), tasks, flat)["qpos_delta"]
+    assert not np.any(np.asarray(zero.qpos_delta))
+    assert not np.any(np.asarray(zero.layout["shifted"])) and not np.any(np.asarray(zero.layout["placed"]))
+    a = res(base.batch(layout, jax.random.PRNGKey(1), 4, scene, tasks, eps), tasks, flat).qpos_delta
+    b = res(base.batch(layout, jax.random.PRNGKey(1), 4, scene, tasks, eps), tasks, flat).qpos_delta
+    c = res(base.batch(layout, jax.random.PRNGKey(2), 4, scene, tasks, eps), tasks, flat).qpos_delta
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert np.abs(np.asarray(a) - np.asarray(c)).max() > 1e-3
-    assert set(layout.identity(scene)) == set(layout.sample(jax.random.PRNGKey(0), 3, scene))
+    assert set(layout.identity(scene).parts()) == set(layout.sample(jax.random.PRNGKey(0), 3, scene).parts())
 
 
 def test_reference_radii_and_one_kind_per_world_by_default(scene):
@@ -126,14 +127,14 @@ def test_reference_radii_and_one_kind_per_world_by_default(scene):
         == pytest.approx([0.04, 0.12, 0.08, 0.04])
     keys = jax.random.split(jax.random.PRNGKey(3), 400)
     for level in (1, 5):
-        lay = jax.vmap(lambda k: layout.sample(k, level, scene))(keys)["layout"]
+        lay = jax.vmap(lambda k: layout.sample(k, level, scene))(keys).layout
         radius, count = np.asarray(lay["radius"]), np.asarray(lay["count"])
         shift = radius > 0
         assert np.all(shift != (count > 0))                          # exactly one kind per world
         assert np.all(radius[shift] == np.float32(layout.shift_radius(SUITE, level)))
         assert np.all(count[~shift] == layout.COUNT[level])
         assert 0.4 < shift.mean() < 0.6, shift.mean()
-    both = BOTH.sample(keys[0], 2, scene)["layout"]
+    both = BOTH.sample(keys[0], 2, scene).layout
     assert float(both["radius"]) > 0 and int(both["count"]) == 2
 
 
@@ -145,8 +146,8 @@ def test_objects_move_by_the_level_distance(scene, states, resolve):
         for ti in range(len(TASKS)):
             for e in (0, 17):
                 p = resolve(BOTH.sample(jax.random.PRNGKey(10 * level + e + ti), level, scene), ti, states[ti, e])
-                delta = np.asarray(p["qpos_delta"])
-                moved = np.asarray(p["layout"]["shifted"])
+                delta = np.asarray(p.qpos_delta)
+                moved = np.asarray(p.layout["shifted"])
                 root = tb.root[ti]
                 for i, a in enumerate(qadr):
                     dist = np.linalg.norm(delta[a:a + 2])
@@ -177,8 +178,8 @@ def test_no_penetration_at_reset_and_stable_after_settling(scene, states, resolv
     for ti in range(len(TASKS)):
         e = (11 * level + 3 * ti) % states.shape[1]
         p = resolve(BOTH.sample(jax.random.PRNGKey(100 * level + ti), level, scene), ti, states[ti, e])
-        delta = np.asarray(p["qpos_delta"], np.float64)
-        placed = np.asarray(p["layout"]["placed"])
+        delta = np.asarray(p.qpos_delta, np.float64)
+        placed = np.asarray(p.layout["placed"])
         assert placed.sum() == layout.COUNT[level], placed
         base_env, env = _cpu(scene, ti, states[ti, e]), _cpu(scene, ti, states[ti, e] + np.r_[0, delta, np.zeros(m.nv)])
         # Reset: no contact penetrates deeper than 2 mm beyond what the unperturbed state already has.
@@ -224,7 +225,7 @@ def test_goal_objects_stay_on_the_table(scene, states, resolve):
         for e in range(0, 50, 10):
             p = resolve(BOTH.sample(jax.random.PRNGKey(e + ti), 5, scene), ti, states[ti, e])
             q0 = states[ti, e, 1:1 + m.nq]
-            q = q0 + np.asarray(p["qpos_delta"])
+            q = q0 + np.asarray(p.qpos_delta)
             for body in goal:
                 a = tb.obj_qadr[names.index(body)]
                 assert outside(q[a], q[a + 1], tb.area[ti]) <= outside(q0[a], q0[a + 1], tb.area[ti]) + 1e-6, body
@@ -249,14 +250,14 @@ def test_through_the_mjx_env(scene, states):
 
     load = jax.jit(lambda p: jax.vmap(lambda f, t, i, w, q: env.reset_to(f, t, i, w, perturbation=q))(
         flat, tasks, inits, jnp.arange(2), p))
-    plain, zero, three = load({}), load(cell(0)), cell(3)
+    plain, zero, three = load(Perturbation()), load(cell(0)), cell(3)
     for a, b in [(plain.data.qpos, zero.data.qpos), (plain.data.xpos, zero.data.xpos),
                  (plain.data.qvel, zero.data.qvel)]:
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     moved = load(three)
     np.testing.assert_allclose(np.asarray(moved.data.qpos) - np.asarray(plain.data.qpos),
-                               np.asarray(three["qpos_delta"]), atol=1e-6)
-    assert np.asarray(three["layout"]["shifted"]).any()
+                               np.asarray(three.qpos_delta), atol=1e-6)
+    assert np.asarray(three.layout["shifted"]).any()
     with pytest.raises(ValueError, match="distractors"):
         layout.sample(jax.random.PRNGKey(0), 2, info)       # the default mode needs a scene with distractors
 
@@ -286,9 +287,9 @@ def test_a_floor_scene_of_libero_object_shifts_and_places_without_penetration():
     tb = tables(sc)
     st = scene_distractors.pad_states(np.load(paths.task_dir("libero_object") / "00_init.npy"), sc.mj_model)
     p = layout.resolve(BOTH.sample(jax.random.PRNGKey(5), 5, sc), sc, 0, st[0])
-    delta = np.asarray(p["qpos_delta"], np.float64)
-    assert np.asarray(p["layout"]["placed"]).sum() == layout.COUNT[5]
-    assert np.asarray(p["layout"]["shifted"]).all()
+    delta = np.asarray(p.qpos_delta, np.float64)
+    assert np.asarray(p.layout["placed"]).sum() == layout.COUNT[5]
+    assert np.asarray(p.layout["shifted"]).all()
     for a in tb.obj_qadr:
         assert 0 < np.linalg.norm(delta[a:a + 2]) <= layout.shift_radius("libero_object", 5) + 1e-6
     base_env, env = _cpu(sc, 0, st[0]), _cpu(sc, 0, st[0] + np.r_[0, delta, np.zeros(sc.mj_model.nv)])

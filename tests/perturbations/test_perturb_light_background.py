@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from mjx_tasks.assets import paths, scene, scene_background
+from mjx_tasks.sim.perturbation import Perturbation
 from perturbations import background, base, light
 
 POOL = scene.SceneEdits(background_pool=True)
@@ -41,7 +42,7 @@ def test_light_ranges_per_level(models):
     keys = jax.random.split(jax.random.PRNGKey(0), 300)
     every = jax.jit(lambda ks: [jax.vmap(lambda k: light.sample(k, lv, si))(ks) for lv in range(1, 6)])(keys)
     for level in range(1, 6):
-        p = every[level - 1]["model"]
+        p = every[level - 1].model
         lo, hi = (level - 0.75) / 5, level / 5
         f = np.asarray(p["light_diffuse"]) / m.light_diffuse            # one factor per world, all lights
         assert np.allclose(f, f[:, :1, :1], rtol=1e-5)
@@ -62,7 +63,7 @@ def test_light_ranges_per_level(models):
         assert np.all((amb >= 0) & (amb <= u[:, None, None] * light.AMBIENT_MAX + 1e-6))
         cast = np.asarray(p["light_castshadow"])
         assert cast.dtype == bool and abs(cast.mean() - u.mean()) < 0.08
-    zero = light.sample(keys[0], 0, si)["model"]
+    zero = light.sample(keys[0], 0, si).model
     np.testing.assert_array_equal(zero["light_diffuse"], m.light_diffuse.astype(np.float32))
     jax.tree.map(np.testing.assert_array_equal, light.sample(keys[1], 4, si), light.sample(keys[1], 4, si))
     with pytest.raises(ValueError, match="level"):
@@ -118,7 +119,7 @@ def test_background_levels(models):
     role_of = {int(mat): r for r, mats in pool.items() for mat in mats}
     own = {r: scene_background.texture_mean(p, scene_background.nominal_material(p, g)) for r, g in roles.items()}
     keys = jax.random.split(jax.random.PRNGKey(0), 40)
-    every = jax.jit(lambda ks: {lv: jax.vmap(lambda k: background.sample(k, lv, si))(ks)["model"]["geom_matid"]
+    every = jax.jit(lambda ks: {lv: jax.vmap(lambda k: background.sample(k, lv, si))(ks).model["geom_matid"]
                                 for lv in background.LEVEL_PLAN})(keys)
     for level, (changed, half) in background.LEVEL_PLAN.items():
         matid = np.asarray(every[level])
@@ -139,7 +140,7 @@ def test_background_levels(models):
         others = np.setdiff1d(np.arange(p.ngeom), np.concatenate([roles[r] for r in changed]))
         assert np.all(matid[:, others] == p.geom_matid[others])
     jax.tree.map(np.testing.assert_array_equal, background.sample(keys[0], 3, si), background.sample(keys[0], 3, si))
-    np.testing.assert_array_equal(background.sample(keys[0], 0, si)["model"]["geom_matid"], p.geom_matid)
+    np.testing.assert_array_equal(background.sample(keys[0], 0, si).model["geom_matid"], p.geom_matid)
 
 
 # -- in the env ------------------------------------------------------------------------------------
@@ -158,11 +159,11 @@ def sim():
     plain = jax.jit(lambda k: benv.reset(k, tasks, inits))(key)
     perturbed = jax.jit(lambda k, p: benv.reset(k, tasks, inits, perturbation=p))
     si = base.scene_info(env)
-    ident = {"model": {**light.identity(si)["model"], **background.identity(si)["model"]}}
+    ident = Perturbation(model={**light.identity(si).model, **background.identity(si).model})
 
     def world1(axis, level, k=jax.random.PRNGKey(4)):
         """World 0 unperturbed, world 1 `axis` at `level`."""
-        one = {"model": {**ident["model"], **axis.sample(k, level, si)["model"]}}
+        one = Perturbation(model={**ident.model, **axis.sample(k, level, si).model})
         return jax.tree.map(lambda a, b: jnp.stack([a, b]), ident, one)
 
     return SimpleNamespace(env=env, plain=plain, si=si, ident=ident, world1=world1,
@@ -182,8 +183,8 @@ def test_level_zero_is_the_unperturbed_env(sim):
     _same_physics(s, sim.plain)
     for axis in (light, background):   # what batch() gives at level 0 is that identity
         cell = base.batch(axis, jax.random.PRNGKey(2), 0, sim.si, jnp.array([0, 0]), jnp.array([0, 3]))
-        for f, v in cell["model"].items():
-            np.testing.assert_array_equal(v, both["model"][f])
+        for f, v in cell.model.items():
+            np.testing.assert_array_equal(v, both.model[f])
 
 
 def test_light_changes_pixels_not_physics(sim):
@@ -197,7 +198,7 @@ def test_light_changes_pixels_not_physics(sim):
 
 def test_shadows_are_per_world(sim):
     """The scene's lights cast no shadows; turning them on in world 1 darkens some pixels there only."""
-    on = {"model": {**sim.ident["model"], "light_castshadow": jnp.ones_like(sim.ident["model"]["light_castshadow"])}}
+    on = Perturbation(model={**sim.ident.model, "light_castshadow": jnp.ones_like(sim.ident.model["light_castshadow"])})
     s = sim.reset(jax.tree.map(lambda a, b: jnp.stack([a, b]), sim.ident, on))
     img, ref = np.asarray(s.obs["agentview"]).astype(int), np.asarray(sim.plain.obs["agentview"]).astype(int)
     np.testing.assert_array_equal(img[0], ref[0])

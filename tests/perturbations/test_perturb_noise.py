@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from mjx_tasks.sim.perturbation import Perturbation
 from perturbations import base, noise
 
 KIND = {name: i for i, name in enumerate(noise.CORRUPTIONS)}
@@ -173,18 +174,18 @@ def test_level_zero_is_bit_exact_and_seeds_are_deterministic(every_severity):
 
 def test_sample_levels_and_bad_input():
     keys = jax.random.split(jax.random.PRNGKey(0), 400)
-    every = jax.jit(lambda ks: [jax.vmap(lambda k: noise.sample(k, lv))(ks)["image"] for lv in range(1, 6)])(keys)
+    every = jax.jit(lambda ks: [jax.vmap(lambda k: noise.sample(k, lv))(ks).image for lv in range(1, 6)])(keys)
     for level in range(1, 6):
         p = every[level - 1]
         assert set(np.unique(p["severity"])) == {2 * level - 1, 2 * level}
         assert set(np.unique(p["kind"])) == set(range(1, len(noise.CORRUPTIONS)))
     a, b = noise.sample(keys[0], 3), noise.sample(keys[0], 3)
     jax.tree.map(np.testing.assert_array_equal, a, b)
-    assert int(noise.sample(keys[0], 0)["image"]["kind"]) == 0
+    assert int(noise.sample(keys[0], 0).image["kind"]) == 0
     with pytest.raises(ValueError, match="level"):
         noise.sample(keys[0], 7)
     with pytest.raises(ValueError, match="uint8"):
-        noise.apply(jnp.zeros((2, 8, 8, 3), jnp.float32), noise.identity()["image"])
+        noise.apply(jnp.zeros((2, 8, 8, 3), jnp.float32), noise.identity().image)
     with pytest.raises(ValueError, match="lack"):
         noise.apply(jnp.zeros((2, 8, 8, 3), jnp.uint8), {"kind": jnp.zeros(2, jnp.int32)})
 
@@ -202,7 +203,7 @@ def sim():
     plain = jax.jit(lambda k: benv.reset(k, tasks, inits))(key)
     # The perturbed reset also applies the transform to the clean images, for comparison (one compile).
     perturbed = jax.jit(lambda k, p, clean: (benv.reset(k, tasks, inits, perturbation=p),
-                                             noise.apply(clean, p["image"])))
+                                             noise.apply(clean, p.image)))
     return SimpleNamespace(env=env, plain=plain, si=base.scene_info(env),
                            reset=lambda p: perturbed(key, p, plain.obs["agentview"]))
 
@@ -213,7 +214,7 @@ def test_noise_changes_only_the_agentview(sim):
     for k in ("agentview", "wrist"):
         np.testing.assert_array_equal(np.asarray(zero.obs[k]), np.asarray(sim.plain.obs[k]))
     fog = {"kind": jnp.array([0, KIND["fog"]]), "severity": jnp.array([0, 6]), "seed": jnp.array([0, 5], jnp.uint32)}
-    s, expected = sim.reset({"image": fog})                # world 0 clean, world 1 fogged
+    s, expected = sim.reset(Perturbation(image=fog))                # world 0 clean, world 1 fogged
     ag, clean = np.asarray(s.obs["agentview"]), np.asarray(sim.plain.obs["agentview"])
     np.testing.assert_array_equal(ag, np.asarray(expected))
     np.testing.assert_array_equal(ag[0], clean[0])

@@ -152,7 +152,7 @@ def test_camera_pose_is_setup_cameras(scene):
     for view in VIEWS:
         t = _named("_view_{}_{}_{}_{}_{}_initstate_0".format(*view))
         w = _world(t, scene)
-        pos, quat = np.asarray(w.perturbation["model"]["cam_pos"]), np.asarray(w.perturbation["model"]["cam_quat"])
+        pos, quat = np.asarray(w.perturbation.model["cam_pos"]), np.asarray(w.perturbation.model["cam_quat"])
         p_ref, q_ref = setup_camera(pos_av, quat_av, view[0], view[1], view[2] / 100, view[3], view[4])
         np.testing.assert_allclose(pos[c], p_ref, atol=1e-6)
         assert min(np.abs(quat[c] - q_ref).max(), np.abs(quat[c] + q_ref).max()) < 1e-6, view
@@ -166,9 +166,9 @@ def test_robot_world_carries_the_variants_qpos(scene):
     t = _named("_initstate_141")
     w = _world(t, scene)
     p = w.perturbation
-    np.testing.assert_array_equal(np.asarray(p["nullspace_target"]), np.float32(QPOS_141))
-    np.testing.assert_array_equal(np.asarray(p["reset_qpos"]), np.float32(QPOS_141))
-    assert not np.asarray(p["qpos_delta"]).any()                      # reference mode: the stored arm pose
+    np.testing.assert_array_equal(np.asarray(p.nullspace_target), np.float32(QPOS_141))
+    np.testing.assert_array_equal(np.asarray(p.reset_qpos), np.float32(QPOS_141))
+    assert not np.asarray(p.qpos_delta).any()                      # reference mode: the stored arm pose
     # the structure cells.cell gives one world of the init axis in reference mode
     ours = cells.cell("init", jax.random.PRNGKey(0), 5, scene, [3], [0], mode="reference")
     one = jax.tree.map(lambda x: x[0], ours)
@@ -180,15 +180,15 @@ def test_robot_world_carries_the_variants_qpos(scene):
 def test_noise_kind_and_severity(scene):
     for n in (1, 10, 11, 23, 40, 50):
         w = _world(_named(f"_noise_{n}"), scene)
-        img = w.perturbation["image"]
+        img = w.perturbation.image
         assert (noise.CORRUPTIONS[int(img["kind"])], int(img["severity"])) == control_env_noise(n)
         assert img["seed"].dtype == np.uint32
         assert int(img["redraw"]) == 1                      # a new draw every frame, as ControlEnv.step
         assert w.provenance["source"] == "reference" and "one per frame" in w.provenance["notes"][0]
         assert jax.tree.structure(w.perturbation) == jax.tree.structure(noise.identity())
     a, b = _world(_named("_noise_23"), scene), _world(_named("_noise_23"), scene, seed=1)
-    assert int(a.perturbation["image"]["seed"]) == int(_world(_named("_noise_23"), scene).perturbation["image"]["seed"])
-    assert int(a.perturbation["image"]["seed"]) != int(b.perturbation["image"]["seed"])
+    assert int(a.perturbation.image["seed"]) == int(_world(_named("_noise_23"), scene).perturbation.image["seed"])
+    assert int(a.perturbation.image["seed"]) != int(b.perturbation.image["seed"])
 
 
 def _delta_xy(scene, delta) -> dict[str, np.ndarray]:
@@ -199,7 +199,7 @@ def _delta_xy(scene, delta) -> dict[str, np.ndarray]:
 def test_layout_shift_moves_exactly_the_shifted_regions_objects(scene):
     tb = tables(scene)
     w = _world(_named("_level2_sample1", base=0), scene)
-    delta = np.asarray(w.perturbation["qpos_delta"])
+    delta = np.asarray(w.perturbation.qpos_delta)
     moved = {"akita_black_bowl_1": SHIFT0["main_table_bowl_region"], "cookies_1": SHIFT0["main_table_box_region"]}
     for inst, d in _delta_xy(scene, delta).items():
         np.testing.assert_allclose(d, moved.get(inst, (0.0, 0.0)), atol=1e-7, err_msg=inst)
@@ -208,9 +208,9 @@ def test_layout_shift_moves_exactly_the_shifted_regions_objects(scene):
         a = tb.obj_qadr[tb.obj_names.index(inst + "_main")]
         expect[a:a + 2] = dxy
     np.testing.assert_array_equal(delta, np.float32(expect))          # nothing else: z, quaternions, arm, distractors
-    assert [tb.obj_names[i] for i in np.flatnonzero(w.perturbation["layout"]["shifted"])] == [
+    assert [tb.obj_names[i] for i in np.flatnonzero(w.perturbation.layout["shifted"])] == [
         "akita_black_bowl_1_main", "cookies_1_main"]
-    assert not np.asarray(w.perturbation["layout"]["placed"]).any()
+    assert not np.asarray(w.perturbation.layout["placed"]).any()
     assert w.provenance["source"] == "reference" and "fixtures_not_moved" not in w.provenance
 
 
@@ -220,13 +220,13 @@ def test_layout_shift_carries_stacks_and_flags_fixtures(scene):
     idx = {n[:-5]: i for i, n in enumerate(tb.obj_names)}
     assert root["akita_black_bowl_1"] == idx["cookies_1"] and root["akita_black_bowl_2"] == -1   # precondition
     w = _world(_named("_level2_sample1", base=3), scene)
-    d = _delta_xy(scene, w.perturbation["qpos_delta"])
+    d = _delta_xy(scene, w.perturbation.qpos_delta)
     box = SHIFT3["main_table_box_region"]
     np.testing.assert_allclose(d["cookies_1"], box, atol=1e-7)
     np.testing.assert_allclose(d["akita_black_bowl_1"], box, atol=1e-7)       # rests on the box: moves with it
     for inst in ("akita_black_bowl_2", "plate_1", "glazed_rim_porcelain_ramekin_1"):
         assert not d[inst].any(), inst
-    assert np.count_nonzero(np.asarray(w.perturbation["qpos_delta"])) == 4
+    assert np.count_nonzero(np.asarray(w.perturbation.qpos_delta)) == 4
     prov = w.provenance
     assert prov["source"] == "partial" and prov["fixtures_not_moved"] == ["wooden_cabinet_1"]
     assert any("akita_black_bowl_2" in n for n in prov["notes"])
@@ -235,8 +235,8 @@ def test_layout_shift_carries_stacks_and_flags_fixtures(scene):
 def test_layout_add_places_distractors_at_the_named_points(scene):
     tb = tables(scene)
     w = _world(_named("_add_13"), scene)
-    delta = np.asarray(w.perturbation["qpos_delta"], np.float64)
-    placed = np.asarray(w.perturbation["layout"]["placed"])
+    delta = np.asarray(w.perturbation.qpos_delta, np.float64)
+    placed = np.asarray(w.perturbation.layout["placed"])
     assert placed.tolist() == [True, True, True, False, False]
     for k, a in enumerate(tb.d_qadr):
         q = tb.d_parked[k] + delta[a:a + 7]
@@ -273,11 +273,11 @@ def test_provenance_marks_light_background_and_add_as_ours(scene):
         assert (src[t.name] == "ours") == ours, t.name
     light = _world(_named("_light_3"), scene)
     assert any(f"level {P.UNLABELED_LEVEL}" in n for n in light.provenance["notes"])       # unlabeled
-    assert set(light.perturbation["model"]) >= {"light_diffuse", "light_dir"}
+    assert set(light.perturbation.model) >= {"light_diffuse", "light_dir"}
     again = _world(_named("_light_3"), scene)                          # deterministic in the task
     assert jax.tree.all(jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), light.perturbation, again.perturbation))
     bg = _world(_named("_table_4"), scene)
-    assert "geom_matid" in bg.perturbation["model"] and "level 4" in bg.provenance["notes"][0]
+    assert "geom_matid" in bg.perturbation.model and "level 4" in bg.provenance["notes"][0]
 
 
 def test_instructions(scene):
@@ -287,7 +287,7 @@ def test_instructions(scene):
     assert P.instruction(cam, "clean") == " ".join(cam.base_name.split("_"))
     lang = _named("_language_2_view_0_0_100_0_0_initstate_0")
     w = _world(lang, scene)
-    assert w.instruction == "kindly lift the dark bowl" and w.perturbation == {}
+    assert w.instruction == "kindly lift the dark bowl" and w.perturbation.parts() == {}
     assert _world(lang, scene, instructions="clean").instruction == P.instruction(lang, "clean")
     kitchen = _named("_view_300_0_100_0_0_initstate_0", "libero_10")
     assert P.instruction(kitchen) == "turn on the stove and put the moka pot on it view 300 0 100 0 0 initstate 0"
@@ -332,13 +332,13 @@ def test_batch_worlds_stack_for_the_env(scene):
     (layout,) = [b for b in P.plan(TABLE, suites=[SPATIAL], axes=["layout"])]
     ws = P.worlds(layout, scene, TABLE)
     stacked = P.stack(ws)
-    assert stacked["qpos_delta"].shape == (3, scene.mj_model.nq)
-    assert cells.combine([stacked])["qpos_delta"].shape == (3, scene.mj_model.nq)
+    assert stacked.qpos_delta.shape == (3, scene.mj_model.nq)
+    assert cells.combine([stacked]).qpos_delta.shape == (3, scene.mj_model.nq)
     assert [d["layout"] for d in cells.describe(stacked)] == [{"shifted": 2, "distractors": 0},
                                                               {"shifted": 2, "distractors": 0},
                                                               {"shifted": 0, "distractors": 3}]
     (cams,) = P.plan(TABLE, suites=[SPATIAL], axes=["camera"])
-    assert P.stack(P.worlds(cams, scene, TABLE))["model"]["cam_pos"].shape == (6, scene.mj_model.ncam, 3)
+    assert P.stack(P.worlds(cams, scene, TABLE)).model["cam_pos"].shape == (6, scene.mj_model.ncam, 3)
     with pytest.raises(ValueError, match="different axes"):
         P.stack([ws[0], P.world_perturbation(_named("_noise_1"), scene, TABLE)])
     other = scene_info_from_cache(SPATIAL, (0, 3), EDITS)
