@@ -370,11 +370,9 @@ def train(a: argparse.Namespace) -> dict:
     def put(batch: dict) -> dict:
         return TS.put_batch(batch, shard[2], a.batch)
 
-    def build(total_steps: int):
-        oc = TS.replace_total_steps(opt_cfg, total_steps)
-        return oc, TS.make_train_step(cfg, oc, mask, a.accum, aug, a.seed, shard)
-
-    opt_cfg, step_fn = build(total)
+    # One compiled step for the whole run: the schedule's length is an argument (fixed after calibration).
+    opt_cfg = TS.replace_total_steps(opt_cfg, total)
+    step_fn = TS.make_train_step(cfg, opt_cfg, mask, a.accum, aug, a.seed, shard)
     n_params = policy.count_params(params)
     n_train = sum(policy.count_params(params[k]) for k in params if mask[k])
     flops = flops_per_step(cfg, opt_cfg, mask, aug, a, params, opt_state, b0)
@@ -416,7 +414,7 @@ def train(a: argparse.Namespace) -> dict:
     deadline = t_start + a.minutes * 60 - spent if a.minutes else None
     pause_at = t_start + a.session_minutes * 60 if a.session_minutes else None
     # Another invocation (after --session-minutes) compiles once more: budget for it.
-    recompiles = 2 if (a.session_minutes and a.minutes and a.session_minutes < a.minutes) else 1
+    recompiles = 1 if (a.session_minutes and a.minutes and a.session_minutes < a.minutes) else 0
 
     def seconds() -> float:
         return spent + time.perf_counter() - t_start
@@ -438,7 +436,8 @@ def train(a: argparse.Namespace) -> dict:
                 say(f"\n[train] --session-minutes {a.session_minutes}: checkpoint at step {step}; "
                     f"continue with --resume")
                 return {"paused_at": step, "total_steps": total}
-            params, opt_state, m = step_fn(params, opt_state, put(batch), jnp.int32(step))
+            params, opt_state, m = step_fn(params, opt_state, put(batch), jnp.int32(step),
+                                           jnp.int32(opt_cfg.total_steps))
             step += 1
             n_last += 1
             if step < total:
@@ -452,17 +451,18 @@ def train(a: argparse.Namespace) -> dict:
                 jax.block_until_ready(params)
                 t0 = time.perf_counter()
                 for _ in range(2):
-                    params, opt_state, m = step_fn(params, opt_state, put(batch), jnp.int32(step))
+                    params, opt_state, m = step_fn(params, opt_state, put(batch), jnp.int32(step),
+                                           jnp.int32(opt_cfg.total_steps))
                     step += 1
                     batch = batcher.get(step)
                 jax.block_until_ready(params)
                 dt = (time.perf_counter() - t0) / 2
-                left = deadline - time.perf_counter() - recompiles * first_step_s   # rebuilt steps compile again
+                left = deadline - time.perf_counter() - recompiles * first_step_s   # a resumed process compiles again
                 total = max(step + 1, step + int(left / dt * 0.97))
                 if a.steps is not None:
                     total = min(total, a.steps)
                 total = int(multihost.agree(total))   # process 0's clock decides for all
-                opt_cfg, step_fn = build(total)
+                opt_cfg = TS.replace_total_steps(opt_cfg, total)
                 calib_at = None
                 say(f"\n[train] {dt * 1e3:.0f} ms/step: {total} steps fit --minutes {a.minutes}")
                 if bar:
@@ -575,7 +575,7 @@ def flops_per_step(cfg, opt_cfg, mask, aug, a, params, opt_state, batch) -> floa
     fn = TS.make_train_step(cfg, opt_cfg, mask, 1, aug, a.seed, donate=False)
     sp = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), (params, opt_state))
     try:
-        cost = fn.lower(sp[0], sp[1], mb, jnp.int32(0)).cost_analysis()
+        cost = fn.lower(sp[0], sp[1], mb, jnp.int32(0), jnp.int32(opt_cfg.total_steps)).cost_analysis()
         cost = cost[0] if isinstance(cost, (list, tuple)) else cost
         f = float(cost["flops"]) if cost and cost.get("flops") else None
     except Exception:  # noqa: BLE001 - best effort
@@ -640,12 +640,12 @@ def bench(argv: list[str]) -> list[dict]:
             dev_b = jax.device_put(batch, shard[2])
             t0 = time.perf_counter()
             for s in range(2):
-                params, opt_state, m = fn(params, opt_state, dev_b, jnp.int32(s))
+                params, opt_state, m = fn(params, opt_state, dev_b, jnp.int32(s), jnp.int32(oc.total_steps))
             jax.block_until_ready(m)
             rec["compile_s"] = time.perf_counter() - t0
             t0 = time.perf_counter()
             for s in range(a.steps):
-                params, opt_state, m = fn(params, opt_state, dev_b, jnp.int32(s + 2))
+                params, opt_state, m = fn(params, opt_state, dev_b, jnp.int32(s + 2), jnp.int32(oc.total_steps))
             jax.block_until_ready(m)
             dt = (time.perf_counter() - t0) / a.steps
             rec.update(fits=True, step_ms=dt * 1e3, samples_per_s=B / dt, flops_per_step=flops,

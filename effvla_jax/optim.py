@@ -49,15 +49,19 @@ class OptState(NamedTuple):
     nu: Any          # second moments, likewise
 
 
-def learning_rate(cfg: AdamWConfig, step: jax.Array | int) -> jax.Array:
+def learning_rate(cfg: AdamWConfig, step: jax.Array | int, total_steps: jax.Array | int | None = None) -> jax.Array:
     """LR of the update taken when `step` updates are already done (0-based, = state.step).
     Linear warmup lr * (step + 1) / warmup_steps, so no update is wasted at lr 0 and the peak is
     reached at step warmup_steps - 1; then a cosine from lr at step warmup_steps down to
     `min_lr_ratio * lr` at step total_steps, flat after. With the defaults (total_steps=1) the
-    first update gets the full lr."""
+    first update gets the full lr. `total_steps` (may be traced) overrides cfg.total_steps, so a
+    compiled step serves any schedule length (train.py fixes it only after timing a few steps)."""
     s = jnp.asarray(step, jnp.float32)
     warm = (s + 1) / max(cfg.warmup_steps, 1)
-    span = max(cfg.total_steps - cfg.warmup_steps, 1)
+    if total_steps is None:
+        span = max(cfg.total_steps - cfg.warmup_steps, 1)
+    else:
+        span = jnp.maximum(jnp.asarray(total_steps, jnp.int32) - cfg.warmup_steps, 1).astype(jnp.float32)
     frac = jnp.clip((s - cfg.warmup_steps) / span, 0.0, 1.0)
     cos = cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + jnp.cos(jnp.pi * frac))
     return cfg.lr * jnp.where(s < cfg.warmup_steps, warm, cos)
@@ -92,9 +96,10 @@ def init(params: Any, mask: Any = None) -> OptState:
 
 
 def update(cfg: AdamWConfig, grads: Any, state: OptState, params: Any, mask: Any = None,
-           decay_mask: Any = None) -> tuple[Any, OptState, dict]:
+           decay_mask: Any = None, total_steps: jax.Array | int | None = None) -> tuple[Any, OptState, dict]:
     """One AdamW step. Returns (new params, new state, {'grad_norm' (pre-clip, trainable leaves
-    only), 'lr'}). `decay_mask` (True = decay) is combined with `mask`; default: decay all."""
+    only), 'lr'}). `decay_mask` (True = decay) is combined with `mask`; default: decay all.
+    `total_steps`: the schedule's length where it is not cfg's (see learning_rate)."""
     train = _full_mask(mask, params)
     decay = _full_mask(decay_mask, params)
     leaves_p, treedef = jax.tree.flatten(params)
@@ -106,7 +111,7 @@ def update(cfg: AdamWConfig, grads: Any, state: OptState, params: Any, mask: Any
     gnorm = jnp.sqrt(sum(sq)) if sq else jnp.zeros((), jnp.float32)
     # optax-style clipping: scale = clip / max(norm, clip), no epsilon.
     scale = 1.0 if cfg.clip_norm is None else cfg.clip_norm / jnp.maximum(gnorm, cfg.clip_norm)
-    lr = learning_rate(cfg, state.step)
+    lr = learning_rate(cfg, state.step, total_steps)
     step = state.step + 1
     t = step.astype(jnp.float32)
     c1, c2 = 1 - cfg.b1 ** t, 1 - cfg.b2 ** t  # bias corrections

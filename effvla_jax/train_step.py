@@ -5,7 +5,7 @@ Pure JAX, no simulator imports. Pieces:
   and the projector with the vision tower V and language backbone L frozen; stage B trains all.
   (FAST decodes through the LM itself, so its stage A trains only the projector and proprio encoder.)
 - `augment(images, key, cfg)`: random resized crop + colour jitter, per image, in JAX, uint8 in/out.
-- `make_train_step(...)`: jitted (params, opt_state, batch, step) -> (params, opt_state, metrics);
+- `make_train_step(...)`: jitted (params, opt_state, batch, step, total_steps) -> (params, opt_state, metrics);
   the batch [accum * micro, ...] is split into `accum` micro-batches scanned with summed fp32 grads.
   The per-step RNG is fold_in(seed key, step), so a resumed run draws the same noise / crops.
 - `shardings(...)`: the batch split over a 1-D 'data' mesh of all devices (every process's, in a
@@ -176,9 +176,11 @@ def make_loss_fn(cfg: policy.PolicyConfig, aug: AugmentConfig) -> Callable:
 def make_train_step(cfg: policy.PolicyConfig, opt_cfg: optim.AdamWConfig, mask: dict[str, bool],
                     accum: int = 1, aug: AugmentConfig = AugmentConfig(), seed: int = 0,
                     shard: tuple[Any, Any, Any] | None = None, donate: bool = True) -> Callable:
-    """jit(params, opt_state, batch, step) -> (params, opt_state, metrics).
+    """jit(params, opt_state, batch, step, total_steps) -> (params, opt_state, metrics).
 
-    batch leaves have leading size accum * micro; `step` (int32) picks the RNG stream. Metrics are
+    batch leaves have leading size accum * micro; `step` (int32) picks the RNG stream; `total_steps`
+    (int32) is the LR schedule's length, an argument rather than opt_cfg's constant so that fixing it
+    after calibration (train.py --minutes) reuses the compiled step. Metrics are
     micro-batch means of the loss's metrics plus 'grad_norm' and 'lr'. Frozen subtrees come back
     as the very same arrays (optim's mask), so stage A leaves V and L bit-identical.
     """
@@ -187,7 +189,7 @@ def make_train_step(cfg: policy.PolicyConfig, opt_cfg: optim.AdamWConfig, mask: 
     loss_fn = make_loss_fn(cfg, aug)
     decay = None  # decay_mask_ndim would need params; weight decay default is 0 (see train.py)
 
-    def run(params, opt_state, batch, step):
+    def run(params, opt_state, batch, step, total_steps):
         train_p, frozen_p = split_trainable(params, mask)
         key = step_key(seed, step)
         B = jax.tree.leaves(batch)[0].shape[0]
@@ -217,13 +219,13 @@ def make_train_step(cfg: policy.PolicyConfig, opt_cfg: optim.AdamWConfig, mask: 
             g = jax.tree.map(lambda x: x / accum, g)
             m = jax.tree.map(lambda x: x / accum, m)
         full_g = {k: (g[k] if mask[k] else jax.tree.map(jnp.zeros_like, params[k])) for k in params}
-        new_p, new_s, om = optim.update(opt_cfg, full_g, opt_state, params, mask, decay)
+        new_p, new_s, om = optim.update(opt_cfg, full_g, opt_state, params, mask, decay, total_steps)
         return new_p, new_s, {**m, **om}
 
     kw: dict[str, Any] = {}
     if shard is not None:
         p_sh, o_sh, b_sh = shard
-        kw = dict(in_shardings=(p_sh, o_sh, b_sh, None), out_shardings=(p_sh, o_sh, None))
+        kw = dict(in_shardings=(p_sh, o_sh, b_sh, None, None), out_shardings=(p_sh, o_sh, None))
     return jax.jit(run, donate_argnums=(0, 1) if donate else (), **kw)
 
 

@@ -1,6 +1,7 @@
 """train.py at tiny scale: stage-A masks, resume == uninterrupted, checkpoints, bad data, augmentation."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import sys
@@ -53,7 +54,7 @@ def test_stage_a_leaves_v_and_l_bit_identical():
     fn = TS.make_train_step(cfg, optim.AdamWConfig(lr=1e-2, total_steps=4), mask, donate=False)
     p, s = p0, st
     for i in range(3):
-        p, s, m = fn(p, s, _tiny_batch(cfg), jnp.int32(i))
+        p, s, m = fn(p, s, _tiny_batch(cfg), jnp.int32(i), jnp.int32(4))
     assert _leaves_equal(p0["vision"], p["vision"]) and _leaves_equal(p0["language"], p["language"])
     assert not _leaves_equal(p0["head"], p["head"]) and not _leaves_equal(p0["projector"], p["projector"])
     assert int(s.step) == 3 and float(m["grad_norm"]) > 0
@@ -72,7 +73,7 @@ def test_accumulation_matches_one_big_batch():
     outs = []
     for acc in (1, 2):
         fn = TS.make_train_step(cfg, oc, mask, accum=acc, aug=aug, donate=False)
-        outs.append(fn(p0, optim.init(p0, mask), b, jnp.int32(0)))
+        outs.append(fn(p0, optim.init(p0, mask), b, jnp.int32(0), jnp.int32(2)))
     for x, y in zip(jax.tree.leaves(outs[0][0]), jax.tree.leaves(outs[1][0])):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=0, atol=2e-5)  # Adam step ~ lr = 1e-3
     np.testing.assert_allclose(float(outs[0][2]["grad_norm"]), float(outs[1][2]["grad_norm"]), rtol=1e-4)
@@ -222,3 +223,23 @@ def test_cli_stage_a_then_stage_b_from_init(demo_dir, tmp_path):
     with pytest.raises(SystemExit, match="not 'oft'"):
         train.main(["--substrate", "oft", "--scale", "tiny", "--data", str(demo_dir), "--out", str(tmp_path / "C"),
                     "--init", a["final"]])
+
+
+def test_step_compiles_once_for_any_schedule_length():
+    """train.py fixes total_steps after timing a few steps: that must not recompile the step (it cost a
+    second compilation of the whole model on the GPU), and the later steps follow the new schedule."""
+    cfg = scales.make_config("oft", "tiny")
+    p = policy.create(jax.random.PRNGKey(0), cfg)
+    mask = TS.stage_mask("B")
+    oc = optim.AdamWConfig(lr=1e-2, warmup_steps=1, total_steps=10**9)
+    fn = TS.make_train_step(cfg, oc, mask, donate=False)
+    s = optim.init(p, mask)
+    b = _tiny_batch(cfg)
+    lrs = []
+    for i, total in enumerate((10**9, 10**9, 3, 3)):
+        p, s, m = fn(p, s, b, jnp.int32(i), jnp.int32(total))
+        lrs.append(float(m["lr"]))
+    assert fn._cache_size() == 1
+    short = dataclasses.replace(oc, total_steps=3)
+    assert lrs[2] == pytest.approx(float(optim.learning_rate(short, 2))) and lrs[3] == 0.0
+    assert lrs[1] == pytest.approx(float(optim.learning_rate(oc, 1)))

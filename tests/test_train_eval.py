@@ -16,7 +16,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import eval as eval_cli  # noqa: E402
 import train  # noqa: E402
 from effvla_jax import checkpoint, train_data  # noqa: E402
-from test_demos import _write  # noqa: E402
+from demo_helpers import write_constructed_demos as _write  # noqa: E402
 
 
 def test_checkpoint_runs_through_eval_policy_factory(tmp_path):

@@ -16,7 +16,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent / "expert"))
 
 from effvla_jax import weights  # noqa: E402
 from multiprocess_launch import launch  # noqa: E402
-from test_demos import _write  # noqa: E402
+from demo_helpers import write_constructed_demos as _write  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -27,7 +27,8 @@ for name, devs, fsdp in (("one", jax.devices()[:1], False), ("dp", jax.devices()
     st = optim.init(p0, mask)
     sh = TS.shardings(TS.make_mesh(devs), p0, st, b, fsdp=fsdp, fsdp_min_size=256)
     fn = TS.make_train_step(cfg, oc, mask, aug=aug, shard=sh, donate=False)
-    p, s, m = fn(jax.device_put(p0, sh[0]), jax.device_put(st, sh[1]), jax.device_put(b, sh[2]), jnp.int32(0))
+    p, s, m = fn(jax.device_put(p0, sh[0]), jax.device_put(st, sh[1]), jax.device_put(b, sh[2]), jnp.int32(0),
+                 jnp.int32(oc.total_steps))
     if name == "dp":
         assert len(jax.device_put(b, sh[2])["images"].sharding.device_set) == 2
     if name == "fsdp":

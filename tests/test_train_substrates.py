@@ -41,7 +41,7 @@ def test_few_steps_reduce_the_loss(substrate):
     before = float(loss(params))
     st = optim.init(params, mask)
     for i in range(6):
-        params, st, m = fn(params, st, batch, jnp.int32(0))       # same step key: same noise each time
+        params, st, m = fn(params, st, batch, jnp.int32(0), jnp.int32(6))       # same step key: same noise each time
         assert np.isfinite(float(m["loss"])) and float(m["grad_norm"]) > 0
     after = float(loss(params))
     assert after < 0.9 * before, f"{substrate}: loss {before:.4f} -> {after:.4f}"

@@ -1,5 +1,6 @@
 """AdamW against a plain-numpy reference, the LR schedule, frozen-subtree masks, jit."""
 
+import dataclasses
 import functools
 import math
 
@@ -155,3 +156,14 @@ def test_bad_config_and_masks():
         optim.init(params, {"a": jnp.array(True), "b": True})
     with pytest.raises(ValueError, match="prefix"):
         optim.init(params, {"a": True, "zzz": True})
+
+
+def test_traced_schedule_length_equals_the_static_one():
+    """learning_rate(cfg, s, total) under jit (total traced) == the cfg's own total, bit for bit."""
+    base = optim.AdamWConfig(lr=3e-4, warmup_steps=10, total_steps=10, min_lr_ratio=0.1)
+    traced = jax.jit(lambda s, t: optim.learning_rate(base, s, t))
+    for total in (10, 11, 500, 12066, 10**9):
+        cfg = dataclasses.replace(base, total_steps=total)
+        for s in (0, 5, 9, 10, 11, 250, 499, 500, 12065, 10**6):
+            want = np.float32(optim.learning_rate(cfg, s))
+            assert np.float32(traced(jnp.int32(s), jnp.int32(total))) == want, (total, s)
