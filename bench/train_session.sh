@@ -6,6 +6,7 @@
 #   bash bench/train_session.sh train:effvla               # 10-min budget (TRAIN_MINUTES), paused at
 #   bash bench/train_session.sh train:effvla:resume        #   SESSION_MINUTES (8.5; empty: one invocation)
 #   bash bench/train_session.sh eval:effvla:libero_spatial # 500 episodes of RUN/final, policy_success.jsonl
+#   bash bench/train_session.sh plus:effvla:libero_spatial # the LIBERO-Plus grid of RUN/final (needs the --axes all pack)
 #   bash bench/train_session.sh bench:sim      (also bench:sim:vocab, :others, bench:lll, bench:lll:big, bench:lll:A)
 # On-the-fly data (no demos:* parts, nothing on disk): DATA=expert:libero_spatial,expert:libero_object makes
 # train.py generate the expert demos in its own process (then the train part's time includes them).
@@ -87,6 +88,18 @@ for part in "$@"; do
       cp "$WORK/eval_${s}_${suite}.json" "$RESULTS/"
       python train.py record-success --ckpt "$ck" --summary "$WORK/eval_${s}_${suite}.json" --suite "$suite" \
         --expect-episodes "${EXPECT_EPISODES:-500}" --out "$RESULTS/policy_success.jsonl" || exit 1 ;;
+    # plus:SUBSTRATE:SUITE: the trained checkpoint on the LIBERO-Plus grid of SUITE (PLUS_AXES x PLUS_LEVELS x
+    # PLUS_EPISODES per cell; default all 7 axes x 5 levels x 70 = 2,450 episodes, PLUS_EXPECT); needs the suite's
+    # pack built with --axes all. Resumable like eval:*; the axis table comes back beside the summary.
+    plus:*)
+      spec=${part#plus:}; s=${spec%%:*}; suite=${spec#*:}
+      ck="$WORK/runs/${s}_${SCALE}/final"; name="plus_${s}_${SCALE}_${suite}"
+      python eval.py --policy "ckpt:$ck" --suites "$suite" --axes "${PLUS_AXES:-all}" --levels "${PLUS_LEVELS:-1-5}" \
+        --episodes-per-cell "${PLUS_EPISODES:-70}" --quiet --time-budget "${EVAL_TIME_BUDGET:-500}" --runs-dir "$WORK/evals" \
+        --name "$name" --out "$WORK/$name.json" --bench-record "$RESULTS/eval_grid.jsonl" ${EVAL_FLAGS:-} || exit 1
+      cp "$WORK/$name.json" "$RESULTS/" && cp "$WORK/evals/$name/table_axis.csv" "$RESULTS/${name}_axis.csv" || exit 1
+      python train.py record-success --ckpt "$ck" --summary "$WORK/$name.json" --suite "plus:$suite" \
+        --expect-episodes "${PLUS_EXPECT:-2450}" --out "$RESULTS/policy_success.jsonl" || exit 1 ;;
     *) echo "unknown part $part" >&2; exit 2 ;;
   esac
 done

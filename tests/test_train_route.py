@@ -1,6 +1,7 @@
 """The learned-policy route of bench/train_session.sh at tiny scale on CPU, as the GPU runs it:
 train.py with on-the-fly expert demos (generated in the training process, never on disk), then
-eval.py on the final checkpoint, then the train.jsonl / policy_success.jsonl records."""
+eval.py on the final checkpoint (LIBERO and one LIBERO-Plus cell), then the train.jsonl / policy_success.jsonl
+records."""
 from __future__ import annotations
 
 import json
@@ -23,8 +24,10 @@ def test_tiny_route_trains_on_the_fly_and_evaluates(tmp_path):
            "TRAIN_FLAGS": "--steps 4 --log-every 1 --demo-episodes 2 --demo-resolution 32 --demo-max-steps 6 "
                           "--demo-keep-failed",
            "EVAL_EPISODES": "1", "EVAL_FLAGS": "--tasks 0 --max-steps 8", "EXPECT_EPISODES": "1",
+           "PLUS_AXES": "camera", "PLUS_LEVELS": "2", "PLUS_EPISODES": "1", "PLUS_EXPECT": "1",
            "EFFVLA_COMMIT": "route-test"}
-    r = subprocess.run(["bash", "bench/train_session.sh", "train:effvla", "eval:effvla:libero_spatial"], cwd=REPO,
+    r = subprocess.run(["bash", "bench/train_session.sh", "train:effvla", "eval:effvla:libero_spatial",
+                        "plus:effvla:libero_spatial"], cwd=REPO,
                        env=env, capture_output=True, text=True, timeout=1500)
     assert r.returncode == 0, (r.stdout + r.stderr)[-4000:]
     assert "load on device" not in r.stdout + r.stderr             # Warp's module messages: --verbose only
@@ -38,11 +41,15 @@ def test_tiny_route_trains_on_the_fly_and_evaluates(tmp_path):
     steps = [x["step"] for x in log]          # (the --minutes calibration steps are not logged)
     assert steps == sorted(set(steps)) and steps[-1] == 4 and all(math.isfinite(x["loss"]) for x in log)
 
-    (ps,) = _lines(results / "policy_success.jsonl")
+    ps, plus = _lines(results / "policy_success.jsonl")
     assert (ps["substrate"], ps["scale"], ps["suite"], ps["episodes"]) == ("effvla", "tiny", "libero_spatial", 1)
     assert 0.0 <= ps["success_rate"] <= 1.0 and ps["train_steps"] == 4 and ps["data"] == "expert:libero_spatial:0"
     assert ps["git_commit"] == "route-test" and ps["command"].startswith("python eval.py --policy ckpt:")
     assert ps["train_minutes"] > 0
+    assert (plus["suite"], plus["episodes"], plus["train_steps"]) == ("plus:libero_spatial", 1, 4)
+    assert "--axes camera --levels 2" in plus["command"]
+    axis_table = (results / "plus_effvla_tiny_libero_spatial_axis.csv").read_text()
+    assert "camera" in axis_table
 
     meta = json.loads((work / "runs" / "effvla_tiny" / "final" / "config.json").read_text())["meta"]
     assert meta["demo_counts"] == {"libero_spatial/0": {"attempted": 2, "kept": 2}}
