@@ -22,7 +22,7 @@ poll() {
   done
   tail -c 6000 "$R/chain.log"
   kill -0 "$(cat /tmp/chain.pid 2>/dev/null)" 2>/dev/null && echo "=== chain running" || echo "=== chain done"
-  [ -n "${OUT:-}" ] && cp "$R"/*.jsonl "$R"/*.json "$R/chain.log" "$OUT/" 2>/dev/null
+  [ -n "${OUT:-}" ] && cp "$R"/*.jsonl "$R"/*.json "$R"/*.csv "$R/chain.log" "$OUT/" 2>/dev/null
   ls -la "$R"
 }
 case "${1:-}" in
