@@ -1,7 +1,8 @@
 """Task specs from the scene cache, and what the perturbation axes read about a scene.
 
 `load_task(suite, index)` is a task's JSON (scene, goal predicates, fixture poses, language) as the export
-wrote it, exported first where the cache lacks it and the LIBERO packages are installed. `SceneInfo` is
+wrote it, exported first where the cache lacks it and the LIBERO packages are installed. `init_states(suite,
+index, m)` are its stored init states in the layout of the model `m` (own scene, distractors, union). `SceneInfo` is
 what every LIBERO-Plus axis may read about the scene of an env (perturbations.base.scene_info builds it
 from a LiberoEnv); `scene_info_from_cache` builds the same without an MJX env.
 """
@@ -14,7 +15,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from mjx_tasks.assets import export, paths
+from mjx_tasks.assets import export, paths, scene_distractors, scene_union
 from mjx_tasks.assets import scene as scene_lib
 
 
@@ -29,6 +30,18 @@ def load_task(suite: str, index: int) -> dict[str, Any]:
     return json.loads(p.read_text())
 
 
+def init_states(suite: str, index: int, m: mujoco.MjModel) -> np.ndarray:
+    """A task's stored init states [50, 1 + nq + nv] in the layout of `m`: its own scene, that scene with
+    distractors (parked at qpos0), or the suite's union scene (scene_union.map_states)."""
+    states = np.load(paths.task_dir(suite) / f"{index:02d}_init.npy")
+    union = scene_union.union_suite(m)
+    if union is None:
+        return scene_distractors.pad_states(states, m)
+    if union != suite:
+        raise ValueError(f"the model is the union scene of {union}, not of {suite}")
+    return scene_union.map_states(states, scene_union.load(suite), index, m)
+
+
 @dataclass(frozen=True, eq=False)
 class SceneInfo:
     """What axes may read about the env's scene (built once per env by `perturbations.base.scene_info(env)`)."""
@@ -41,12 +54,12 @@ class SceneInfo:
     task_ids: tuple[int, ...]
 
 
-def scene_info_from_cache(suite: str, tasks: tuple[int, ...], edits=None) -> SceneInfo:
+def scene_info_from_cache(suite: str, tasks: tuple[int, ...], edits=None, union: bool = False) -> SceneInfo:
     """The same SceneInfo straight from the scene cache (task JSONs + bundle), without building an MJX env:
-    for drawing and inspecting perturbations on the host (tools, tests)."""
+    for drawing and inspecting perturbations on the host (tools, tests). `union`: the suite's union scene."""
     tasks = tuple(int(t) for t in tasks)
     specs = tuple(json.loads((paths.task_dir(suite) / f"{t:02d}.json").read_text()) for t in tasks)
-    scenes = {s["scene"] for s in specs}
+    scenes = {scene_union.load(suite)["scene"]} if union else {s["scene"] for s in specs}
     if len(scenes) != 1:
         raise ValueError(f"tasks {tasks} of {suite} use {len(scenes)} scenes; a SceneInfo describes one")
     sid = scenes.pop()

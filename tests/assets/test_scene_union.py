@@ -1,0 +1,195 @@
+"""libero_object's union scene (mjx_tasks.assets.scene_union) against each task's own scene, on CPU MuJoCo.
+
+Built from the exported scenes on first use (~10 s with the tasks' bundles built). Checked: every name a
+task's goal and fixtures use resolves; the stored init states map onto the union by joint name; the parked
+objects touch nothing, stay put and show in no camera; and a scripted reach / grasp / lift recorded in a
+task's own scene, replayed as raw `ctrl` through `mujoco.mj_step` in both models, gives the same robot and
+object trajectories.
+"""
+from __future__ import annotations
+
+import json
+
+import mujoco
+import numpy as np
+import pytest
+
+from mjx_tasks.assets import paths, scene, scene_union
+from mjx_tasks.assets.tasks import init_states
+from mjx_tasks.sim import cpu_reference
+from mjx_tasks.sim.cpu_reference import PROBE_PLAN, CpuOSCEnv, probe_action
+
+SUITE = "libero_object"
+TASKS = tuple(range(10))
+# The probe, then a second approach / grasp / lift of the target and a long hold: 220 control steps,
+# 5,500 physics steps. Measured: bit-identical (0.0) for all 10 tasks from init state 0. 1 um is the
+# requirement; round-off grows fast here (LIBERO's 1 ms contact time constant): the same task's own scene
+# run with the dense instead of the sparse Jacobian ends up 1.5 cm (task 1) to 25 cm (task 0) apart.
+PLAN = PROBE_PLAN + (("above", 30), ("down", 10), ("close", 6), ("lift", 20), ("settle", 100))
+TOL_TRAJECTORY = 1e-6
+J, B = mujoco.mjtObj.mjOBJ_JOINT, mujoco.mjtObj.mjOBJ_BODY
+
+
+@pytest.fixture(scope="module")
+def union():
+    if not (paths.task_dir(SUITE) / "09.json").exists():
+        pytest.skip(f"{SUITE} not exported")
+    info = scene_union.load(SUITE)
+    return info, scene.load_model(info["scene"])
+
+
+def _spec(task: int) -> dict:
+    return json.loads((paths.task_dir(SUITE) / f"{task:02d}.json").read_text())
+
+
+def _parked_bodies(m: mujoco.MjModel, info: dict, task: int) -> list[int]:
+    used = set(info["tasks"][str(task)]["objects"])
+    return [mujoco.mj_name2id(m, B, f"{o}_main") for o in info["objects"] if o not in used]
+
+
+def _robot_and_objects(own: mujoco.MjModel, uni: mujoco.MjModel, dofs: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """qpos (or dof) addresses of every joint of the own scene (robot, the task's objects), own and in the union."""
+    adr = "jnt_dofadr" if dofs else "jnt_qposadr"
+    a, b = [], []
+    for j in range(own.njnt):
+        free = own.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE
+        width = (6 if dofs else 7) if free else 1
+        ju = mujoco.mj_name2id(uni, J, mujoco.mj_id2name(own, J, j))
+        a += range(getattr(own, adr)[j], getattr(own, adr)[j] + width)
+        b += range(getattr(uni, adr)[ju], getattr(uni, adr)[ju] + width)
+    return np.array(a), np.array(b)
+
+
+def test_union_holds_every_task(union):
+    info, m = union
+    assert scene_union.union_suite(m) == SUITE and m.opt.jacobian == mujoco.mjtJacobian.mjJAC_SPARSE
+    objects = sorted({o for t in TASKS for o in _spec(t)["objects"]})
+    assert sorted(info["objects"]) == objects and info["objects"][-1] == "basket_1"   # the goals' container last
+    for t in TASKS:
+        spec = _spec(t)
+        for p in spec["predicates"]:
+            for key, kind in (("item", B), ("support", B), ("site", mujoco.mjtObj.mjOBJ_SITE)):
+                if key in p:
+                    assert mujoco.mj_name2id(m, kind, p[key]) >= 0, f"task {t}: {p[key]} not in the union"
+        for name in list(spec["fixture_poses"]) + [f"{o}_main" for o in spec["objects"]]:
+            assert mujoco.mj_name2id(m, B, name) >= 0, f"task {t}: body {name} not in the union"
+    # Differing placement regions are LIBERO's init samplers' sites, which no goal uses.
+    assert set(info["sites_differing"]) <= {"floor_target_object_region", "floor_other_object_region_0"}
+
+
+def test_init_states_map_by_joint_name(union):
+    info, m = union
+    for t in (0, 7):
+        own = scene.load_model(_spec(t)["scene"])
+        raw = np.load(paths.task_dir(SUITE) / f"{t:02d}_init.npy")
+        mapped = init_states(SUITE, t, m)
+        assert mapped.shape == (len(raw), 1 + m.nq + m.nv)
+        qo, qu = _robot_and_objects(own, m)
+        np.testing.assert_array_equal(mapped[:, 1 + qu], raw[:, 1 + qo])
+        np.testing.assert_array_equal(mapped[:, 0], raw[:, 0])
+        for b in _parked_bodies(m, info, t):          # parked: at qpos0, at rest
+            j = int(m.body_jntadr[b])
+            qa, da = m.jnt_qposadr[j], m.jnt_dofadr[j]
+            np.testing.assert_array_equal(mapped[:, 1 + qa:1 + qa + 7], np.broadcast_to(m.qpos0[qa:qa + 7], (len(raw), 7)))
+            assert not mapped[:, 1 + m.nq + da:1 + m.nq + da + 6].any()
+        vo, vu = _robot_and_objects(own, m, dofs=True)
+        np.testing.assert_array_equal(mapped[:, 1 + m.nq + vu], raw[:, 1 + own.nq + vo])
+
+
+def _record(env: CpuOSCEnv, init: np.ndarray, body: int, monkeypatch) -> list[np.ndarray]:
+    """The raw ctrl of every physics step of the scripted plan in `env` (recorded in cpu_reference's mj_step)."""
+    ctrl: list[np.ndarray] = []
+
+    class Recording:
+        def __getattr__(self, name):
+            return getattr(mujoco, name)
+
+        def mj_step(self, m, d):
+            ctrl.append(d.ctrl.copy())
+            mujoco.mj_step(m, d)
+
+    monkeypatch.setattr(cpu_reference, "mujoco", Recording())
+    env.reset_to(init)
+    for phase, n in PLAN:
+        for k in range(n):
+            env.step(probe_action(phase, k, env.eef_pos, env.data.xpos[body]))
+    monkeypatch.undo()
+    return ctrl
+
+
+def _replay(m: mujoco.MjModel, state: np.ndarray, ctrl: list[np.ndarray]):
+    d = mujoco.MjData(m)
+    d.time, d.qpos[:], d.qvel[:] = state[0], state[1:1 + m.nq], state[1 + m.nq:]
+    mujoco.mj_forward(m, d)
+    for c in ctrl:
+        d.ctrl[:] = c
+        mujoco.mj_step(m, d)
+        yield d
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_trajectory_matches_the_own_scene(union, task, monkeypatch):
+    info, m = union
+    spec = _spec(task)
+    own = scene.load_model(spec["scene"])
+    own.opt.jacobian = mujoco.mjtJacobian.mjJAC_SPARSE   # the union's path (see scene_union's docstring)
+    uni = scene_union.task_model(m, info, task)
+    init = np.load(paths.task_dir(SUITE) / f"{task:02d}_init.npy")[0]
+    target = mujoco.mj_name2id(own, B, spec["predicates"][0]["item"])
+    ctrl = _record(CpuOSCEnv(own, scene.robot_spec(spec["scene"])), init, target, monkeypatch)
+    assert len(ctrl) == 25 * sum(n for _, n in PLAN)
+
+    qo, qu = _robot_and_objects(own, uni)
+    parked = _parked_bodies(uni, info, task)
+    parked_q = np.concatenate([uni.jnt_qposadr[uni.body_jntadr[b]] + np.arange(7) for b in parked])
+    worst, start = 0.0, None
+    for k, (do, du) in enumerate(zip(_replay(own, init, ctrl), _replay(uni, init_states(SUITE, task, uni)[0], ctrl))):
+        if start is None:
+            start = do.xpos[target].copy()
+        worst = max(worst, float(np.abs(do.qpos[qo] - du.qpos[qu]).max()))
+        assert worst <= TOL_TRAJECTORY, f"physics step {k}: robot / objects {worst:.3g} apart"
+        touching = {int(uni.geom_bodyid[g]) for c in du.contact[:du.ncon] for g in (c.geom1, c.geom2)}
+        assert not touching & set(parked), f"physics step {k}: a parked object has a contact"
+    np.testing.assert_array_equal(du.qpos[parked_q], uni.qpos0[parked_q])   # gravity compensated exactly
+    assert np.abs(do.xpos[target] - start).max() > 1e-3, "the probe moved nothing: the check is vacuous"
+    print(f"{SUITE} task {task}: union vs own scene, max deviation {worst:.2e} over {len(ctrl)} physics steps")
+
+
+def test_parked_objects_show_in_no_camera(union):
+    """Every camera renders the same image with the parked objects drawn and hidden (CPU OpenGL)."""
+    info, m = union
+    task = 3
+    uni = scene_union.task_model(m, info, task)
+    d = mujoco.MjData(uni)
+    state = init_states(SUITE, task, uni)[0]
+    d.qpos[:], d.qvel[:] = state[1:1 + uni.nq], state[1 + uni.nq:]
+    mujoco.mj_forward(uni, d)
+    hidden = mujoco.MjvOption()
+    hidden.geomgroup[:] = 1
+    shown = mujoco.MjvOption()
+    shown.geomgroup[:] = 1
+    parked = set(_parked_bodies(uni, info, task))
+    uni.geom_group[[g for g in range(uni.ngeom) if int(uni.geom_bodyid[g]) in parked]] = 5
+    hidden.geomgroup[5] = 0
+    assert uni.ncam >= 6
+    r = mujoco.Renderer(uni, 96, 96)
+    try:
+        for c in range(uni.ncam):
+            images = []
+            for opt in (shown, hidden):
+                r.update_scene(d, camera=c, scene_option=opt)
+                images.append(r.render().copy())
+            name = mujoco.mj_id2name(uni, mujoco.mjtObj.mjOBJ_CAMERA, c)
+            np.testing.assert_array_equal(images[0], images[1], err_msg=f"camera {name} sees a parked object")
+        # The check can fail: the parked objects, moved in front of the agentview camera, do show.
+        a = mujoco.mj_name2id(uni, mujoco.mjtObj.mjOBJ_CAMERA, "agentview")
+        for k, b in enumerate(sorted(parked)):
+            d.qpos[uni.jnt_qposadr[uni.body_jntadr[b]]:][:3] = [0.1 * k, 0.0, 0.1]
+        mujoco.mj_forward(uni, d)
+        images = []
+        for opt in (shown, hidden):
+            r.update_scene(d, camera=a, scene_option=opt)
+            images.append(r.render().copy())
+        assert np.any(images[0] != images[1])
+    finally:
+        r.close()
