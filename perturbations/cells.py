@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_tasks.assets import paths, scene_distractors
+from mjx_tasks.assets.tasks import init_states
 from mjx_tasks.sim.perturbation import Perturbation
 from perturbations import background, base, camera, init, language, layout, light, noise
 
@@ -112,9 +112,8 @@ def env_requirements(axes: Sequence[str], modes: dict[str, str] | None = None) -
 
 @functools.lru_cache(maxsize=8)
 def _stored_states(scene: base.SceneInfo) -> np.ndarray:
-    """[T, E, 1 + nq + nv] the tasks' stored init states, widened to the scene model (distractors)."""
-    states = [scene_distractors.pad_states(np.load(paths.task_dir(scene.suite) / f"{t:02d}_init.npy"),
-                                           scene.mj_model) for t in scene.task_ids]
+    """[T, E, 1 + nq + nv] the tasks' stored init states in the scene model's layout (distractors parked)."""
+    states = [init_states(scene.suite, t, scene.mj_model) for t in scene.task_ids]
     n = min(len(s) for s in states)
     return np.stack([s[:n] for s in states]).astype(np.float32)
 

@@ -20,7 +20,8 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from mjx_tasks.assets import paths, scene as scene_lib, scene_distractors
+from mjx_tasks.assets import scene as scene_lib, scene_distractors
+from mjx_tasks.assets.tasks import init_states
 from perturbations.base import SceneInfo
 
 MARGIN = 0.01           # clearance kept between footprints and obstacles (m)
@@ -150,8 +151,12 @@ def task_tables(m: mujoco.MjModel, spec: dict, states: np.ndarray, objs: list[tu
 
     # What each object rests on: a ray down from its top, through itself (init states are not settled:
     # objects may hover above their support or dip into it).
+    # Objects the task does not use (parked in a union scene, scene_union) stay where they are.
     parent, radius, heights = np.full(len(objs), -1), np.zeros(len(objs)), []
+    listed = set(spec["objects"]) | set(spec.get("fixtures", []))
     for i, (b, a) in enumerate(objs):
+        if mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b).removesuffix("_main") not in listed:
+            continue
         pts = np.concatenate([_world_points(m, d, g) for g in scene_distractors.collision_geoms(m, b)])
         g, z = _ray_down(m, d, d.xpos[b][:2], pts[:, 2].max() + 1e-3, b)
         hit = int(m.body_rootid[m.geom_bodyid[g]]) if g >= 0 else -1
@@ -235,7 +240,7 @@ def tables(scene: SceneInfo) -> Tables:
     d_radius = np.asarray(dist["radius"], np.float64)
     per_task = []
     for spec, tid in zip(scene.task_specs, scene.task_ids):
-        states = scene_distractors.pad_states(np.load(paths.task_dir(scene.suite) / f"{tid:02d}_init.npy"), m)
+        states = init_states(scene.suite, tid, m)
         per_task.append(task_tables(m, spec, states, objs, d_radius))
     nf = max(1, max(len(t["rects"]) for t in per_task))
     nc = max(len(t["cells"]) for t in per_task)

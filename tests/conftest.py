@@ -32,3 +32,11 @@ def spatial_reset(spatial_benv):
 
     reset = jax.jit(lambda k: spatial_benv.reset(k, jnp.array([0, 1]), jnp.array([0, 3])))
     return reset(jax.random.PRNGKey(0))
+
+
+@pytest.fixture(scope="session")
+def object_union_env():
+    """libero_object tasks 0 and 1 (two scenes of their own) in the suite's union scene, 2 worlds."""
+    from mjx_tasks.sim.env import EnvConfig, LiberoEnv
+
+    return LiberoEnv(EnvConfig(suite="libero_object", tasks=(0, 1), union_scene=True), num_worlds=2)

@@ -23,9 +23,9 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from mjx_tasks.assets import paths, scene, scene_distractors
+from mjx_tasks.assets import scene, scene_union
 from mjx_tasks.assets.suites import SETTLE_ACTION, SETTLE_STEPS, get_suite, parse_tasks
-from mjx_tasks.assets.tasks import load_task
+from mjx_tasks.assets.tasks import init_states, load_task
 from mjx_tasks.sim import arm as arm_lib
 from mjx_tasks.sim import controller as osc
 from mjx_tasks.sim import predicates
@@ -73,6 +73,9 @@ class EnvConfig:
     #   with one point per pair: a bowl dropped on a ramekin (libero_spatial task 5, init 2) then got 50
     #   contacts where MuJoCo has 62 and landed 64 mm from MuJoCo's bowl (0.07 mm with "primitive").
     box_box: str = "primitive"
+    # union_scene: all tasks in the suite's union scene (mjx_tasks.assets.scene_union: libero_object's 10
+    #   scenes as one, each task's unused objects parked), so they share one batch and one program.
+    union_scene: bool = False
 
 
 @jax.tree_util.register_dataclass
@@ -107,11 +110,13 @@ class LiberoEnv:
         parse_tasks(",".join(map(str, task_ids)), suite)  # validates the indices
         self.task_ids = tuple(task_ids)
         self.specs = [load_task(config.suite, t) for t in task_ids]
-        scenes = {s["scene"] for s in self.specs}
+        union = scene_union.load(config.suite) if config.union_scene else None
+        scenes = {union["scene"]} if union else {s["scene"] for s in self.specs}
         if len(scenes) != 1:
             raise ValueError(f"tasks {task_ids} of {config.suite} use {len(scenes)} different scenes; an env holds "
                              "one scene (libero_spatial and libero_goal share one across the suite, libero_object "
-                             "and libero_10 have one per task)")
+                             "and libero_10 have one per task; EnvConfig(union_scene=True) puts libero_object's "
+                             "in one)")
         self.scene_id = scenes.pop()
         self.mj_model = scene.load_model(self.scene_id, config.edits)
         self.robot = scene.robot_spec(self.scene_id)
@@ -131,9 +136,8 @@ class LiberoEnv:
         self.eef_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, self.robot["eef_site"])
         self.init_qpos_nominal = np.asarray(self.robot["init_qpos"])
         self.goals = predicates.build_table(m, [s["predicates"] for s in self.specs])
-        # Stored states widened by the parked pose of any distractors in the scene (layout perturbations).
-        init = [scene_distractors.pad_states(np.load(paths.task_dir(config.suite) / f"{t:02d}_init.npy"), m)
-                for t in task_ids]
+        # Stored states in the scene's layout: union addresses, parked distractors (layout perturbations).
+        init = [init_states(config.suite, t, m) for t in task_ids]
         n = min(len(x) for x in init)
         self.init_states = np.stack([x[:n] for x in init])            # [T, 50, 1 + nq + nv]
         if self.init_states.shape[-1] != 1 + m.nq + m.nv:
@@ -151,6 +155,10 @@ class LiberoEnv:
                 if b < 0:
                     raise ValueError(f"fixture body {name!r} of task {task_ids[ti]} not in the scene")
                 self._body_pos[ti, b], self._body_quat[ti, b] = pose["pos"], pose["quat"]
+        # In the union scene a world's task also decides which objects are parked (scene_union.task_fields).
+        self._task_fields = {} if union is None else {
+            k: np.stack([scene_union.task_fields(m, union, t)[k] for t in task_ids]).astype(np.float32)
+            for k in ("body_gravcomp", "body_invweight0", "dof_invweight0")}
         # MJX-warp computes the poses of geoms welded to the world once, when Data is made, and never
         # again; a fixture's static parts (a stove's burner plate, a cabinet's frame) would stay at the
         # template's pose. So every world starts from its task's static geom poses (computed here).
@@ -253,7 +261,8 @@ class LiberoEnv:
     def world_model(self, task: jax.Array, overrides: dict[str, jax.Array] | None = None) -> mjx.Model:
         """The MJX model of a world running `task`, with a perturbation's model fields on top (under vmap,
         these per-world fields get a batch axis)."""
-        fields = {"body_pos": jnp.asarray(self._body_pos)[task], "body_quat": jnp.asarray(self._body_quat)[task]}
+        fields = {"body_pos": jnp.asarray(self._body_pos)[task], "body_quat": jnp.asarray(self._body_quat)[task],
+                  **{k: jnp.asarray(v)[task] for k, v in self._task_fields.items()}}
         fields.update(overrides or {})
         return self.mx.tree_replace(fields)
 

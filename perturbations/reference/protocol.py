@@ -49,6 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_tasks.assets import paths, scene_distractors
+from mjx_tasks.assets.tasks import init_states
 from mjx_tasks.sim.perturbation import Perturbation
 from perturbations import background, camera, cells, init, light, noise
 from perturbations.base import SceneInfo
@@ -243,9 +244,8 @@ def _objects(scene: SceneInfo) -> dict[str, int]:
 
 
 def _start_qpos(scene: SceneInfo, base: int) -> np.ndarray:
-    """qpos of the base task's init state 0, widened to the scene model (distractors parked)."""
-    states = np.load(paths.task_dir(scene.suite) / f"{base:02d}_init.npy")
-    return scene_distractors.pad_states(states, scene.mj_model)[0, 1:1 + scene.mj_model.nq].astype(np.float64)
+    """qpos of the base task's init state 0 in the scene model's layout (distractors parked)."""
+    return init_states(scene.suite, base, scene.mj_model)[0, 1:1 + scene.mj_model.nq].astype(np.float64)
 
 
 def _centres(scene: SceneInfo, qpos: np.ndarray) -> np.ndarray:

@@ -15,7 +15,7 @@ import pytest
 
 from mjx_tasks.assets import paths, scene as scene_lib, scene_distractors
 from mjx_tasks.assets.suites import SETTLE_ACTION
-from mjx_tasks.assets.tasks import scene_info_from_cache
+from mjx_tasks.assets.tasks import init_states, scene_info_from_cache
 from mjx_tasks.sim import cpu_reference
 from mjx_tasks.sim.perturbation import Perturbation
 from perturbations import base, layout
@@ -301,3 +301,27 @@ def test_a_floor_scene_of_libero_object_shifts_and_places_without_penetration():
         env.step(np.asarray(SETTLE_ACTION))
     for a in tb.obj_qadr:
         np.testing.assert_allclose(env.data.qpos[a:a + 2] - base_env.data.qpos[a:a + 2], delta[a:a + 2], atol=0.01)
+
+
+def test_the_union_scene_lays_out_only_the_task_objects():
+    """libero_object's union scene (mjx_tasks.assets.scene_union): the objects a task does not use stay
+    parked (never shifted, not counted in the placement areas), so the task's tables are its own scene's."""
+    own = _scene_info("libero_object", (2,), scene_lib.DEFAULT_EDITS)
+    uni = scene_info_from_cache("libero_object", (2,), scene_lib.DEFAULT_EDITS, union=True)
+    to, tu = tables(own), tables(uni)
+    for key in ("area", "d_area", "cells", "rects"):
+        np.testing.assert_allclose(getattr(tu, key), getattr(to, key), atol=1e-6, err_msg=key)
+    used = {f"{o}_main" for o in uni.task_specs[0]["objects"]}
+    for i, name in enumerate(tu.obj_names):
+        if name not in used:
+            assert tu.root[0, i] == -1, f"{name} is parked: it must stay"
+            continue
+        k = to.obj_names.index(name)
+        assert tu.radius[0, i] == pytest.approx(to.radius[0, k])
+        assert (tu.root[0, i] >= 0) == (to.root[0, k] >= 0)
+    st = init_states("libero_object", 2, uni.mj_model)
+    p = layout.resolve(layout.axis("shift").sample(jax.random.PRNGKey(5), 5, uni), uni, 0, st[0])
+    delta = np.asarray(p["qpos_delta"])
+    for name, a in zip(tu.obj_names, tu.obj_qadr):
+        moved = np.linalg.norm(delta[a:a + 2])
+        assert (moved > 0) == (name in used), f"{name}: shifted by {moved:.3f} m"
