@@ -4,9 +4,12 @@ LIBERO asset packages (e.g. the GPU machine, whose calls carry at most 64 MiB), 
     python -m mjx_tasks.assets.carry pack --suites libero_spatial --out .carry/libero_spatial.tar.xz
     python -m mjx_tasks.assets.carry unpack .carry/libero_spatial.tar.xz
     python -m mjx_tasks.eval.carry pack --suites libero_spatial --axes all --out .carry/libero_spatial-plus.tar.xz
+    python -m mjx_tasks.assets.carry pack --suites libero_object --union --out .carry/libero_object-union.tar.xz
 
 A pack holds, per task, its JSON and init states, and per scene its robot.json and compact bundle (MJB
-with the default edits): everything `LiberoEnv` reads. The raw scene XML stays behind.
+with the default edits): everything `LiberoEnv` reads. The raw scene XML stays behind. With `union`, a suite
+that has a union scene (mjx_tasks.assets.scene_union) travels as that scene and its description instead of
+its tasks' own scenes: what `EnvConfig(union_scene=True)` reads.
 """
 from __future__ import annotations
 
@@ -18,27 +21,16 @@ import tarfile
 from pathlib import Path
 from typing import Callable
 
-from mjx_tasks.assets import paths, scene
+from mjx_tasks.assets import paths, scene, scene_union
 from mjx_tasks.assets.export import export_task
 from mjx_tasks.assets.suites import get_suite, parse_tasks
 
 
-def pack(suites: list[str], out: Path, edits: scene.SceneEdits = scene.DEFAULT_EDITS) -> dict[str, int]:
+def pack(suites: list[str], out: Path, edits: scene.SceneEdits = scene.DEFAULT_EDITS,
+         union: bool = False) -> dict[str, int]:
+    """Write the pack of `suites` to `out`; returns the bundle size per scene."""
     root = paths.cache_root()
-    files: list[Path] = []
-    scenes: set[str] = set()
-    for entry in suites:
-        s, _, sel = entry.partition(":")  # "libero_object:0-2" packs only those tasks (and their scenes)
-        for t in parse_tasks(sel or None, get_suite(s)):
-            spec_path = export_task(s, t)
-            files += [spec_path, spec_path.with_name(f"{t:02d}_init.npy")]
-            scenes.add(json.loads(spec_path.read_text())["scene"])
-    sizes = {}
-    for sid in sorted(scenes):
-        scene.load_model(sid, edits)  # builds the bundle if missing
-        bundle = scene.bundle_path(sid, edits)
-        files += [paths.scene_dir() / sid / "robot.json", bundle]
-        sizes[sid] = bundle.stat().st_size
+    files, sizes = pack_files(suites, edits, union)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(out.suffix + ".tmp")
     with lzma.open(tmp, "wb", preset=6) as xz, tarfile.open(fileobj=xz, mode="w") as tar:
@@ -46,6 +38,31 @@ def pack(suites: list[str], out: Path, edits: scene.SceneEdits = scene.DEFAULT_E
             tar.add(f, arcname=str(f.relative_to(root)))
     tmp.replace(out)
     return sizes
+
+
+def pack_files(suites: list[str], edits: scene.SceneEdits = scene.DEFAULT_EDITS,
+               union: bool = False) -> tuple[list[Path], dict[str, int]]:
+    """The cache files a pack of `suites` holds (bundles built where missing), and the bundle size per scene."""
+    files: list[Path] = []
+    scenes: set[str] = set()
+    for entry in suites:
+        s, _, sel = entry.partition(":")  # "libero_object:0-2" packs only those tasks (and their scenes)
+        as_union = union and s in scene_union.UNION_SUITES
+        if as_union:
+            scenes.add(scene_union.load(s)["scene"])
+            files.append(scene_union.description_path(s))
+        for t in parse_tasks(sel or None, get_suite(s)):
+            spec_path = export_task(s, t)
+            files += [spec_path, spec_path.with_name(f"{t:02d}_init.npy")]
+            if not as_union:
+                scenes.add(json.loads(spec_path.read_text())["scene"])
+    sizes = {}
+    for sid in sorted(scenes):
+        scene.load_model(sid, edits)  # builds the bundle if missing
+        bundle = scene.bundle_path(sid, edits)
+        files += [paths.scene_dir() / sid / "robot.json", bundle]
+        sizes[sid] = bundle.stat().st_size
+    return files, sizes
 
 
 def unpack(archive: Path) -> Path:
@@ -75,6 +92,9 @@ def main(argv: list[str] | None = None, axes_edits: Callable[[str], dict] | None
                     help="pack the bundles built with the scene edits these LIBERO-Plus axes need (e.g. 'all'; "
                          "perturbations.cells.env_requirements; run it as python -m mjx_tasks.eval.carry) "
                          "instead of the default ones")
+    pk.add_argument("--union", action="store_true",
+                    help="pack a suite that has a union scene (libero_object) as that one scene, for "
+                         "EnvConfig(union_scene=True), instead of its tasks' own scenes")
     up = sub.add_parser("unpack")
     up.add_argument("archive", type=Path)
     a = p.parse_args(argv)
@@ -84,7 +104,7 @@ def main(argv: list[str] | None = None, axes_edits: Callable[[str], dict] | None
             if axes_edits is None:
                 p.error("--axes needs the perturbation axes: run python -m mjx_tasks.eval.carry pack ... --axes ...")
             edits = scene.SceneEdits(**axes_edits(a.axes))
-        sizes = pack(a.suites.split(","), a.out, edits)
+        sizes = pack(a.suites.split(","), a.out, edits, union=a.union)
         for sid, n in sizes.items():
             print(f"{sid}: bundle {n / 2**20:.1f} MiB")
         print(f"{a.out}: {a.out.stat().st_size / 2**20:.1f} MiB compressed")

@@ -25,6 +25,8 @@ Init states: a task's stored states are in its own scene's qpos / qvel layout; `
 joint's values to the union's addresses (by joint name) and leaves the others at their parked pose.
 The union's description (`unions/<suite>.json` in the scene cache) records, per task, its own layout and
 those constants, so nothing but the union bundle is needed at run time.
+
+    python -m mjx_tasks.assets.scene_union --suites libero_object     # or on first use by the env
 """
 from __future__ import annotations
 
@@ -323,3 +325,20 @@ def map_states(states: np.ndarray, info: dict, task: int, m: mujoco.MjModel) -> 
         out[..., uq:uq + nq] = states[..., 1 + qa:1 + qa + nq]
         out[..., uv:uv + nv] = states[..., 1 + t["nq"] + da:1 + t["nq"] + da + nv]
     return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    import argparse
+
+    p = argparse.ArgumentParser(description="Build the union scenes (and their bundles) in the scene cache.")
+    p.add_argument("--suites", default=",".join(UNION_SUITES))
+    p.add_argument("--force", action="store_true", help="rebuild a union already in the cache")
+    a = p.parse_args(argv)
+    for suite in a.suites.split(","):
+        info = build(suite, force=a.force)
+        scene.load_model(info["scene"])   # builds the bundle
+        print(f"{suite}: {info['scene']} with {len(info['objects'])} objects for {len(info['tasks'])} tasks")
+
+
+if __name__ == "__main__":
+    main()

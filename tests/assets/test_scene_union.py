@@ -193,3 +193,17 @@ def test_parked_objects_show_in_no_camera(union):
         assert np.any(images[0] != images[1])
     finally:
         r.close()
+
+
+def test_a_union_carry_pack_holds_the_union_instead_of_the_task_scenes(union):
+    from mjx_tasks.assets import carry
+
+    info, _ = union
+    files, sizes = carry.pack_files([f"{SUITE}:0-1"], union=True)
+    names = {str(f.relative_to(paths.cache_root())) for f in files}
+    assert list(sizes) == [info["scene"]]
+    assert f"libero/unions/{SUITE}.json" in names and f"libero/scenes/{info['scene']}/robot.json" in names
+    assert {f"libero/tasks/{SUITE}/{t:02d}{ext}" for t in (0, 1) for ext in (".json", "_init.npy")} <= names
+    assert not any(n.startswith("libero/scenes/scene_") or "/scene_" in n for n in names)
+    plain, _ = carry.pack_files([f"{SUITE}:0-1"])
+    assert len({f for f in plain if f.suffix == ".mjb"}) == 2
