@@ -91,6 +91,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     pp.add_argument("--render-size", type=int, default=None, help="render resolution (default: the obs format's)")
     r = p.add_argument_group("run")
     r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--union-scenes", action="store_true",
+                   help="run libero_object's tasks in its union scene: one batch and one program for the suite "
+                        "instead of one per task (mjx_tasks.assets.scene_union)")
     r.add_argument("--max-worlds", type=int, default=None, help="worlds per batch (default 4096 on GPU, 2 on CPU)")
     r.add_argument("--worlds", type=int, default=None, help=argparse.SUPPRESS)   # old name of --max-worlds
     r.add_argument("--devices", type=int, default=None, help="local devices to split worlds over (default: all)")
@@ -298,6 +301,9 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
 
     multihost.setup(a, "eval.py")   # before anything touches a JAX backend
     if a.protocol == "libero-plus":
+        if a.union_scenes:
+            raise SystemExit("eval.py: --union-scenes is for --protocol bands (the reference protocol runs each "
+                             "task's own scene)")
         return reference_protocol(a, argv, runtimes)
     t_start = time.perf_counter()
     gpu = _on_gpu()
@@ -325,6 +331,8 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
                      "max_steps": g["max_steps"], "modes": g["modes"], "replan": a.replan,
                      "obs_format": fmt.name if fmt else None, "render_size": a.render_size or (fmt.size if fmt else 128),
                      "max_worlds": g["max_worlds"], "devices": a.devices}
+    if a.union_scenes:   # only when set: the run directories of earlier runs keep their config hash
+        result_config["union_scenes"] = True
     try:
         multihost.check_same("grid flags", json.dumps(result_config, sort_keys=True, default=str))
     except ValueError as e:
@@ -343,7 +351,8 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
                               record=max(a.video, 1 if a.rerun else 0),
                               video_dir=store.root / "videos" if a.video else None, rerun=rr,
                               show_progress=not a.quiet, time_budget=a.time_budget,
-                              prefetch=not a.no_prefetch, process_id=proc, num_processes=n_proc)
+                              prefetch=not a.no_prefetch, process_id=proc, num_processes=n_proc,
+                              union_scenes=a.union_scenes)
     extra = {"policy": a.policy, "seed": a.seed, "config_hash": grid.config_hash(result_config),
              "device": config["device"], "git_commit": config["git_commit"], "date": config["date"],
              "process": proc, "processes": n_proc}

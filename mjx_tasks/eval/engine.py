@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_tasks.assets import scene
+from mjx_tasks.assets import scene, scene_union
 from mjx_tasks.assets.progress import Progress
 from mjx_tasks.assets.tasks import load_task
 from mjx_tasks.eval import grid as grid_lib
@@ -59,6 +59,7 @@ class EngineConfig:
     prefetch: bool = True                # build + compile the next batch while the current one runs
     process_id: int = 0                  # this process of a multi-process run (jax.distributed) ...
     num_processes: int = 1               # ... of this many: each runs its share of the unfinished cells
+    union_scenes: bool = False           # suites with a union scene (libero_object) run as one scene
 
 
 def cell_key(seed: int, cell: grid_lib.Cell) -> jax.Array:
@@ -67,6 +68,10 @@ def cell_key(seed: int, cell: grid_lib.Cell) -> jax.Array:
 
 def _scene_of(suite: str, task: int) -> str:
     return load_task(suite, task)["scene"]
+
+
+def _union_scene_of(suite: str, task: int) -> str:
+    return scene_union.load(suite)["scene"] if suite in scene_union.UNION_SUITES else _scene_of(suite, task)
 
 
 def merge_worlds(acc: Perturbation, tree: Perturbation, mask: np.ndarray) -> Perturbation:
@@ -132,8 +137,9 @@ class SceneRuntime:
 def build_scene(cfg: EngineConfig, suite: str, scene_tasks: tuple[int, ...], worlds_per_device: int,
                 axes: list[str], policy_factory: PolicyFactory) -> SceneRuntime:
     req = pcells.env_requirements(axes, cfg.modes) if axes else {"edits": {}, "render": {}, "image_transform": None}
-    env = LiberoEnv(EnvConfig(suite=suite, tasks=scene_tasks, edits=scene.SceneEdits(**req["edits"])),
-                    num_worlds=worlds_per_device)
+    union = cfg.union_scenes and suite in scene_union.UNION_SUITES
+    env = LiberoEnv(EnvConfig(suite=suite, tasks=scene_tasks, edits=scene.SceneEdits(**req["edits"]),
+                              union_scene=union), num_worlds=worlds_per_device)
     policy = policy_factory(env)
     render = None
     if policy.needs_images or cfg.record:
@@ -332,14 +338,15 @@ def _batches(cfg: EngineConfig, done: dict, max_worlds: int) -> list[grid_lib.Ba
     """This process's batches. One process: the whole grid's plan (a resumed run re-runs the very same
     batches). Several: the plan of this process's share of the cells unfinished now; every process must
     have read the same finished cells, so none writes before all have read (the barrier)."""
+    scene_of = _union_scene_of if cfg.union_scenes else _scene_of
     if cfg.num_processes == 1:
-        return grid_lib.plan(cfg.cells, _scene_of, max_worlds)
+        return grid_lib.plan(cfg.cells, scene_of, max_worlds)
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
 
         multihost_utils.sync_global_devices("eval: finished cells read")
     mine = grid_lib.share(cfg.cells, done, cfg.num_processes, cfg.process_id)
-    return grid_lib.plan_share(cfg.cells, mine, _scene_of, max_worlds)
+    return grid_lib.plan_share(cfg.cells, mine, scene_of, max_worlds)
 
 
 def _take(ahead: Future, cfg: EngineConfig, b: grid_lib.Batch, ctx: dict) -> _Prepared:

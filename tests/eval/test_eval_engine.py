@@ -150,3 +150,21 @@ def test_numpy_callback_policy_video_and_rerun(tmp_path):
               "world/objects", "events", "instruction"):
         assert f"{cell}/{p}" in paths, sorted(paths)
     assert paths[f"{cell}/camera/agentview"] == 6 and paths[f"{cell}/action/dx"] == 6
+
+
+def test_union_scenes_run_libero_object_tasks_in_one_batch(tmp_path):
+    """--union-scenes: libero_object's tasks (one scene each) plan as one batch of one env."""
+    from mjx_tasks.eval import grid
+
+    cells = grid.make_cells(["libero_object"], ["none"], [0], 3, tasks=[0, 1, 2])   # one episode per task
+    per_task = engine._batches(engine.EngineConfig(cells=cells), {}, 8)
+    union = engine._batches(engine.EngineConfig(cells=cells, union_scenes=True), {}, 8)
+    assert len(per_task) == 3 and len(union) == 1 and union[0].scene_tasks == (0, 1, 2)
+    args = ["--suites", "libero_object", "--tasks", "0,1", "--axes", "none", "--episodes", "1", "--max-steps", "4",
+            "--max-worlds", "2", "--policy", "random", "--quiet", "--union-scenes", "--runs-dir", str(tmp_path),
+            "--name", "union"]
+    out = eval_cli.main(args)
+    assert out["episodes"] == 2 and out["batches_run"] == 1
+    [rec] = _cells(tmp_path / "union")
+    assert sorted(e["task"] for e in rec["episode_results"]) == [0, 1]
+    assert all(e["steps"] == 4 for e in rec["episode_results"])
