@@ -16,8 +16,8 @@ import pytest
 
 from mjx_tasks.assets import paths, scene, scene_union
 from mjx_tasks.assets.tasks import init_states
-from mjx_tasks.sim import cpu_reference
 from mjx_tasks.sim.cpu_reference import PROBE_PLAN, CpuOSCEnv, probe_action
+from tests.union_helpers import joint_addresses, recorded_ctrl, replay
 
 SUITE = "libero_object"
 TASKS = tuple(range(10))
@@ -47,19 +47,6 @@ def _parked_bodies(m: mujoco.MjModel, info: dict, task: int) -> list[int]:
     return [mujoco.mj_name2id(m, B, f"{o}_main") for o in info["objects"] if o not in used]
 
 
-def _robot_and_objects(own: mujoco.MjModel, uni: mujoco.MjModel, dofs: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """qpos (or dof) addresses of every joint of the own scene (robot, the task's objects), own and in the union."""
-    adr = "jnt_dofadr" if dofs else "jnt_qposadr"
-    a, b = [], []
-    for j in range(own.njnt):
-        free = own.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE
-        width = (6 if dofs else 7) if free else 1
-        ju = mujoco.mj_name2id(uni, J, mujoco.mj_id2name(own, J, j))
-        a += range(getattr(own, adr)[j], getattr(own, adr)[j] + width)
-        b += range(getattr(uni, adr)[ju], getattr(uni, adr)[ju] + width)
-    return np.array(a), np.array(b)
-
-
 def test_union_holds_every_task(union):
     info, m = union
     assert scene_union.union_suite(m) == SUITE and m.opt.jacobian == mujoco.mjtJacobian.mjJAC_SPARSE
@@ -84,7 +71,7 @@ def test_init_states_map_by_joint_name(union):
         raw = np.load(paths.task_dir(SUITE) / f"{t:02d}_init.npy")
         mapped = init_states(SUITE, t, m)
         assert mapped.shape == (len(raw), 1 + m.nq + m.nv)
-        qo, qu = _robot_and_objects(own, m)
+        qo, qu = joint_addresses(own, m)
         np.testing.assert_array_equal(mapped[:, 1 + qu], raw[:, 1 + qo])
         np.testing.assert_array_equal(mapped[:, 0], raw[:, 0])
         for b in _parked_bodies(m, info, t):          # parked: at qpos0, at rest
@@ -92,39 +79,8 @@ def test_init_states_map_by_joint_name(union):
             qa, da = m.jnt_qposadr[j], m.jnt_dofadr[j]
             np.testing.assert_array_equal(mapped[:, 1 + qa:1 + qa + 7], np.broadcast_to(m.qpos0[qa:qa + 7], (len(raw), 7)))
             assert not mapped[:, 1 + m.nq + da:1 + m.nq + da + 6].any()
-        vo, vu = _robot_and_objects(own, m, dofs=True)
+        vo, vu = joint_addresses(own, m, dofs=True)
         np.testing.assert_array_equal(mapped[:, 1 + m.nq + vu], raw[:, 1 + own.nq + vo])
-
-
-def _record(env: CpuOSCEnv, init: np.ndarray, body: int, monkeypatch) -> list[np.ndarray]:
-    """The raw ctrl of every physics step of the scripted plan in `env` (recorded in cpu_reference's mj_step)."""
-    ctrl: list[np.ndarray] = []
-
-    class Recording:
-        def __getattr__(self, name):
-            return getattr(mujoco, name)
-
-        def mj_step(self, m, d):
-            ctrl.append(d.ctrl.copy())
-            mujoco.mj_step(m, d)
-
-    monkeypatch.setattr(cpu_reference, "mujoco", Recording())
-    env.reset_to(init)
-    for phase, n in PLAN:
-        for k in range(n):
-            env.step(probe_action(phase, k, env.eef_pos, env.data.xpos[body]))
-    monkeypatch.undo()
-    return ctrl
-
-
-def _replay(m: mujoco.MjModel, state: np.ndarray, ctrl: list[np.ndarray]):
-    d = mujoco.MjData(m)
-    d.time, d.qpos[:], d.qvel[:] = state[0], state[1:1 + m.nq], state[1 + m.nq:]
-    mujoco.mj_forward(m, d)
-    for c in ctrl:
-        d.ctrl[:] = c
-        mujoco.mj_step(m, d)
-        yield d
 
 
 @pytest.mark.parametrize("task", TASKS)
@@ -136,14 +92,19 @@ def test_trajectory_matches_the_own_scene(union, task, monkeypatch):
     uni = scene_union.task_model(m, info, task)
     init = np.load(paths.task_dir(SUITE) / f"{task:02d}_init.npy")[0]
     target = mujoco.mj_name2id(own, B, spec["predicates"][0]["item"])
-    ctrl = _record(CpuOSCEnv(own, scene.robot_spec(spec["scene"])), init, target, monkeypatch)
+    env = CpuOSCEnv(own, scene.robot_spec(spec["scene"]))
+    env.reset_to(init)
+    with recorded_ctrl(monkeypatch) as ctrl:
+        for phase, n in PLAN:
+            for k in range(n):
+                env.step(probe_action(phase, k, env.eef_pos, env.data.xpos[target]))
     assert len(ctrl) == 25 * sum(n for _, n in PLAN)
 
-    qo, qu = _robot_and_objects(own, uni)
+    qo, qu = joint_addresses(own, uni)
     parked = _parked_bodies(uni, info, task)
     parked_q = np.concatenate([uni.jnt_qposadr[uni.body_jntadr[b]] + np.arange(7) for b in parked])
     worst, start = 0.0, None
-    for k, (do, du) in enumerate(zip(_replay(own, init, ctrl), _replay(uni, init_states(SUITE, task, uni)[0], ctrl))):
+    for k, (do, du) in enumerate(zip(replay(own, init, ctrl), replay(uni, init_states(SUITE, task, uni)[0], ctrl))):
         if start is None:
             start = do.xpos[target].copy()
         worst = max(worst, float(np.abs(do.qpos[qo] - du.qpos[qu]).max()))

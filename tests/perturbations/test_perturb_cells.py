@@ -4,10 +4,11 @@ from __future__ import annotations
 
 
 import jax
+import mujoco
 import numpy as np
 import pytest
 
-from mjx_tasks.assets import scene as scene_lib
+from mjx_tasks.assets import scene as scene_lib, scene_union
 from mjx_tasks.assets.tasks import scene_info_from_cache
 from perturbations import base, cells, language, layout, noise
 
@@ -173,3 +174,23 @@ def test_combine_applies_several_axes_to_the_same_worlds(grid_scene):
         cells.combine([parts["camera"], parts["camera"]])
     with pytest.raises(ValueError, match="'image'"):
         cells.combine([parts["noise"], parts["noise"]])
+
+
+def test_every_axis_draws_for_the_libero_object_union_scene():
+    """The union scene (mjx_tasks.assets.scene_union) with what every axis needs: cells of every axis for
+    two tasks of different own scenes, and the layout moves neither the parked objects nor their pose."""
+    info = scene_info_from_cache("libero_object", (0, 1), scene_lib.SceneEdits(**cells.env_requirements(ALL)["edits"]),
+                                 union=True)
+    for axis in ALL:
+        p = cells.cell(axis, jax.random.PRNGKey(1), 5, info, [0, 1], [0, 0])
+        floats = [np.asarray(x) for x in jax.tree.leaves(p) if np.asarray(x).dtype.kind == "f"]
+        assert all(np.isfinite(x).all() for x in floats), axis
+    p = cells.cell("layout", jax.random.PRNGKey(1), 5, info, [0, 1], [0, 0], mode="both")
+    m, delta = info.mj_model, np.asarray(p["qpos_delta"])
+    for w, spec in enumerate(info.task_specs):
+        parked = [o for o in scene_union.load("libero_object")["objects"] if o not in spec["objects"]]
+        assert len(parked) == 4
+        for o in parked:
+            a = m.jnt_qposadr[m.body_jntadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"{o}_main")]]
+            assert not delta[w, a:a + 7].any(), f"task {spec['index']}: parked {o} moved"
+    assert np.asarray(p["layout"]["placed"]).sum(axis=1).tolist() == [layout.COUNT[5]] * 2
