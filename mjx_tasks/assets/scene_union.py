@@ -258,9 +258,18 @@ def load(suite: str) -> dict[str, Any]:
     p = description_path(suite)
     if p.exists():
         info = json.loads(p.read_text())
-        if info.get("version") == UNION_VERSION:
+        if info.get("version") == UNION_VERSION and not _stale(suite, info):
             return info
     return build(suite, force=True)
+
+
+def _stale(suite: str, info: dict) -> bool:
+    """A task exported again into another scene (scene ids are content hashes) since the union was built."""
+    for t, entry in info["tasks"].items():
+        spec = paths.task_dir(suite) / f"{int(t):02d}.json"
+        if spec.exists() and json.loads(spec.read_text())["scene"] != entry["scene"]:
+            return True
+    return False
 
 
 def union_suite(m: mujoco.MjModel) -> str | None:
