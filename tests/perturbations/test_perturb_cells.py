@@ -186,11 +186,11 @@ def test_every_axis_draws_for_the_libero_object_union_scene():
         floats = [np.asarray(x) for x in jax.tree.leaves(p) if np.asarray(x).dtype.kind == "f"]
         assert all(np.isfinite(x).all() for x in floats), axis
     p = cells.cell("layout", jax.random.PRNGKey(1), 5, info, [0, 1], [0, 0], mode="both")
-    m, delta = info.mj_model, np.asarray(p["qpos_delta"])
+    m, delta = info.mj_model, np.asarray(p.qpos_delta)
     for w, spec in enumerate(info.task_specs):
         parked = [o for o in scene_union.load("libero_object")["objects"] if o not in spec["objects"]]
         assert len(parked) == 4
         for o in parked:
             a = m.jnt_qposadr[m.body_jntadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"{o}_main")]]
             assert not delta[w, a:a + 7].any(), f"task {spec['index']}: parked {o} moved"
-    assert np.asarray(p["layout"]["placed"]).sum(axis=1).tolist() == [layout.COUNT[5]] * 2
+    assert np.asarray(p.layout["placed"]).sum(axis=1).tolist() == [layout.COUNT[5]] * 2

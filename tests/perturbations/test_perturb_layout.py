@@ -321,7 +321,7 @@ def test_the_union_scene_lays_out_only_the_task_objects():
         assert (tu.root[0, i] >= 0) == (to.root[0, k] >= 0)
     st = init_states("libero_object", 2, uni.mj_model)
     p = layout.resolve(layout.axis("shift").sample(jax.random.PRNGKey(5), 5, uni), uni, 0, st[0])
-    delta = np.asarray(p["qpos_delta"])
+    delta = np.asarray(p.qpos_delta)
     for name, a in zip(tu.obj_names, tu.obj_qadr):
         moved = np.linalg.norm(delta[a:a + 2])
         assert (moved > 0) == (name in used), f"{name}: shifted by {moved:.3f} m"
