@@ -80,6 +80,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--demo-resolution", type=int, default=128, help="expert: sources: image size in px")
     p.add_argument("--demo-max-steps", type=int, default=None, help=argparse.SUPPRESS)   # tests: short episodes
     p.add_argument("--demo-keep-failed", action="store_true", help=argparse.SUPPRESS)    # tests
+    p.add_argument("--union-scenes", action="store_true",
+                   help="expert: sources and --eval-suite runs put libero_object's tasks in its union scene "
+                        "(one batch and one compilation for the suite instead of one per task)")
     p.add_argument("--out", default=None, help="run directory (default runs/<substrate>-<scale>-<stage>)")
     p.add_argument("--init", default=None, help="start from this checkpoint's params (e.g. the stage-A result)")
     p.add_argument("--backbone", default=None, metavar="CKPT_OR_RUN_DIR",
@@ -202,7 +205,7 @@ def load_demos(spec: str | None, a: argparse.Namespace):
         t0 = time.perf_counter()
         sources.append(demos.generate_in_memory(
             jobs, episodes=a.demo_episodes, image_every=a.demo_image_every, resolution=a.demo_resolution,
-            max_steps=a.demo_max_steps, seed=a.seed, keep_failed=a.demo_keep_failed,
+            max_steps=a.demo_max_steps, seed=a.seed, keep_failed=a.demo_keep_failed, union_scenes=a.union_scenes,
             show_progress=not a.quiet and multihost.is_primary()))
         say(f"[train] expert demos of {expert} generated in memory in {time.perf_counter() - t0:.0f} s")
     try:
@@ -389,7 +392,7 @@ def train(a: argparse.Namespace) -> dict:
                                                       "lr", "data", "init", "minutes", "min_lr_ratio",
                                                       "weight_decay", "clip", "no_augment", "action_norm",
                                                       "demo_episodes", "demo_image_every", "demo_resolution",
-                                                      "demo_max_steps", "demo_keep_failed")},
+                                                      "demo_max_steps", "demo_keep_failed", "union_scenes")},
                  "obs": obs_meta(cfg, norm, data.cameras[:cfg.num_images], data.image_size),
                  "demo_counts": data.counts, "warmup_steps": opt_cfg.warmup_steps, "command": a.command}
     if backbone:
@@ -554,6 +557,8 @@ def quick_eval(a: argparse.Namespace, run: Run, step: int, params, cfg, meta: di
             str(a.eval_episodes), "--quiet", "--runs-dir", str(run.out / "evals"), "--name", f"step_{step:07d}"]
     if a.eval_max_steps:
         argv += ["--max-steps", str(a.eval_max_steps)]
+    if a.union_scenes:
+        argv += ["--union-scenes"]
     t0 = time.perf_counter()
     try:
         import eval as eval_cli

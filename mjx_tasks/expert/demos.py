@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mjx_tasks.assets import scene_union
 from mjx_tasks.assets.demo_format import DemoError, Episode, ShardWriter
 from mjx_tasks.assets.progress import Progress
 from mjx_tasks.assets.suites import EVAL_SUITES, get_suite, parse_tasks
@@ -48,7 +49,15 @@ def proprio_vector(obs: dict[str, jax.Array]) -> jax.Array:
 
 # ----------------------------------------------------------------------------- generation
 
-def _scene_groups(suite: str, tasks: list[int]) -> list[list[int]]:
+def _uses_union(suite: str, union_scenes: bool) -> bool:
+    return union_scenes and suite in scene_union.UNION_SUITES
+
+
+def _scene_groups(suite: str, tasks: list[int], union_scenes: bool = False) -> list[list[int]]:
+    """Tasks that share one env (one batch, one compiled program): those of one scene, or all of a suite
+    that has a union scene when `union_scenes`."""
+    if _uses_union(suite, union_scenes):
+        return [list(tasks)]
     groups: dict[str, list[int]] = {}
     for t in tasks:
         groups.setdefault(load_task(suite, t)["scene"], []).append(t)
@@ -79,13 +88,15 @@ def make_block_fn(benv, spec, block: int):
 
 def generate(suite: str, tasks: list[int], episodes: int, writer: ShardWriter, *, worlds: int = 64,
              max_steps: int | None = None, seed: int = 0, keep_failed: bool = False,
-             show_progress: bool = True) -> None:
-    """Run the expert on `episodes` init states of each task (batched by scene) and feed the writer."""
+             show_progress: bool = True, union_scenes: bool = False) -> None:
+    """Run the expert on `episodes` init states of each task (batched by scene; `union_scenes`: a suite
+    with a union scene, libero_object, in one batch) and feed the writer."""
     K = writer.image_every
-    for group in _scene_groups(suite, tasks):
+    union = _uses_union(suite, union_scenes)
+    for group in _scene_groups(suite, tasks, union_scenes):
         jobs = [(pos, i) for pos in range(len(group)) for i in range(episodes)]
         n = min(worlds, len(jobs))
-        env = LiberoEnv(EnvConfig(suite=suite, tasks=tuple(group)), num_worlds=n)
+        env = LiberoEnv(EnvConfig(suite=suite, tasks=tuple(group), union_scene=union), num_worlds=n)
         if episodes > env.num_init_states:
             raise DemoError(f"--episodes {episodes} > the {env.num_init_states} fixed init states per task of {suite}")
         benv = BatchedEnv(env, RenderConfig(cameras=writer.cameras, resolution=writer.image_size))
@@ -160,15 +171,17 @@ def default_worlds() -> int:
 def generate_in_memory(jobs: list[tuple[str, list[int]]], *, episodes: int = 50, image_every: int = 2,
                        resolution: int = 128, cameras: tuple[str, ...] = ("agentview", "wrist"),
                        max_steps: int | None = None, worlds: int | None = None, seed: int = 0,
-                       keep_failed: bool = False, show_progress: bool = True) -> ShardWriter:
+                       keep_failed: bool = False, show_progress: bool = True,
+                       union_scenes: bool = False) -> ShardWriter:
     """Expert demos of (suite, tasks) jobs (`parse_specs`) kept in memory: `DemoSet([writer])` reads
     them. Same episodes as `train.py demos` with the same settings."""
     writer = ShardWriter(None, cameras, resolution, image_every,
                          config={"jobs": [[s, t] for s, t in jobs], "episodes": episodes, "image_every": image_every,
-                                 "resolution": resolution, "max_steps": max_steps, "seed": seed})
+                                 "resolution": resolution, "max_steps": max_steps, "seed": seed,
+                                 "union_scenes": union_scenes})
     for suite, tasks in jobs:
         generate(suite, tasks, episodes, writer, worlds=worlds or default_worlds(), max_steps=max_steps,
-                 seed=seed, keep_failed=keep_failed, show_progress=show_progress)
+                 seed=seed, keep_failed=keep_failed, show_progress=show_progress, union_scenes=union_scenes)
     writer.flush()
     _report(writer)
     return writer
@@ -200,6 +213,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--max-steps", type=int, default=None, help="cap on control steps (default: suite horizon)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--keep-failed", action="store_true", help="keep failed episodes too (debugging)")
+    p.add_argument("--union-scenes", action="store_true",
+                   help="libero_object's tasks in its union scene: one batch and one compilation for the suite")
     p.add_argument("--quiet", action="store_true")
     a = p.parse_args(argv)
     suites = [s.strip() for s in a.suites.split(",") if s.strip()]
@@ -227,7 +242,8 @@ def main(argv: list[str] | None = None) -> dict:
     t0 = time.time()
     for s, tasks in jobs:
         generate(s, tasks, a.episodes, writer, worlds=worlds,
-                 max_steps=a.max_steps, seed=a.seed, keep_failed=a.keep_failed, show_progress=not a.quiet)
+                 max_steps=a.max_steps, seed=a.seed, keep_failed=a.keep_failed, show_progress=not a.quiet,
+                 union_scenes=a.union_scenes)
         writer.flush()
     writer.flush()
     _report(writer)

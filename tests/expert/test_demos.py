@@ -127,6 +127,32 @@ def test_generate_short_mjx(tmp_path):
     assert ds.instructions[0] == ds.tasks[0]["instruction"] and ds.tasks[0]["task"] == 0
 
 
+def test_union_scenes_generate_libero_object_in_one_batch(tmp_path, monkeypatch):
+    """--union-scenes: two libero_object tasks of different own scenes share one env (one batch, one
+    compilation), and each world's episode is stored under its own task and instruction."""
+    assert demos._scene_groups("libero_object", [0, 1]) == [[0], [1]]
+    assert demos._scene_groups("libero_object", [0, 1], union_scenes=True) == [[0, 1]]
+    assert demos._scene_groups("libero_spatial", [0, 1], union_scenes=True) == [[0, 1]]
+    built = []
+    real = demos.LiberoEnv
+
+    def counting(config, num_worlds):
+        built.append((config.tasks, config.union_scene, num_worlds))
+        return real(config, num_worlds)
+
+    monkeypatch.setattr(demos, "LiberoEnv", counting)
+    w = demo_format.ShardWriter(tmp_path / "u", ("agentview",), 32, 2, shard_episodes=8)
+    demos.generate("libero_object", [0, 1], 1, w, worlds=2, max_steps=2, keep_failed=True, show_progress=False,
+                   union_scenes=True)
+    w.flush()
+    assert built == [((0, 1), True, 2)]
+    assert w.counts == {"libero_object/0": {"attempted": 1, "kept": 1}, "libero_object/1": {"attempted": 1, "kept": 1}}
+    ds = demo_format.DemoSet(tmp_path / "u")
+    assert [t["task"] for t in ds.tasks] == [0, 1] and "alphabet soup" in ds.tasks[0]["instruction"]
+    b = ds.get(np.arange(len(ds)), 8)
+    assert b["images"].std() > 5 and np.isfinite(b["actions"]).all()
+
+
 def test_demo_frames_are_what_the_eval_adapter_feeds(spatial_reset, spatial_benv):
     """The demo writer's images and proprio of a state equal what the evaluation adapter
     (mjx_tasks.eval.effvla_policy through obs_format 'effvla' at the model's 128 px) builds from it:
