@@ -28,6 +28,7 @@ import numpy as np
 
 from mjx_tasks.assets import paths
 from mjx_tasks.expert import geometry as geo
+from mjx_tasks.expert import reach as reach_model
 
 NONE, PICK, PULL, PUSH, TWIST, DOOR, INSERT = range(7)
 KIND_NAMES = ("none", "pick", "pull", "push", "twist", "door", "insert")
@@ -84,6 +85,7 @@ class ExpertPlan:
     home: np.ndarray          # [3, 3] eef rotation at the robot's init pose
     finger_qadr: np.ndarray   # [2]
     grip: geo.GripperGeometry
+    reach: reach_model.ArmReach
 
     def subgoal_names(self, task: int) -> list[str]:
         return [KIND_NAMES[k] for k in self.kind[task, : self.num_sub[task]]]
@@ -451,7 +453,8 @@ def build_plan(model: mujoco.MjModel, robot: dict, specs: list[dict], flat_state
             grip = _measure_open_gripper(m, d, robot, eef_site, finger_qadr)
             home = _home_rotation(m, robot, eef_site)
         rows.append(task_subgoals(m, d, grip, spec["predicates"], box_index, cache))
-    return _pad(rows, boxes, model.geom_size[boxes].astype(np.float32), eef_site, home, finger_qadr, grip)
+    return _pad(rows, boxes, model.geom_size[boxes].astype(np.float32), eef_site, home, finger_qadr, grip,
+                reach_model.measure_reach(model, robot, eef_site))
 
 
 def _home_rotation(m: mujoco.MjModel, robot: dict, eef_site: int) -> np.ndarray:
@@ -482,7 +485,7 @@ _DEFAULTS = dict(kind=NONE, check_atom=-1, check_jadr=0, check_op=0, check_thr=0
 _VEC = ("point", "out_dir", "finger", "hinge_pos", "hinge_axis", "target_half", "entry_dir")
 
 
-def _pad(rows: list[list[dict]], boxes, box_size, eef_site, home, finger_qadr, grip) -> ExpertPlan:
+def _pad(rows: list[list[dict]], boxes, box_size, eef_site, home, finger_qadr, grip, reach) -> ExpertPlan:
     T, S, K, B = len(rows), max(1, max(len(r) for r in rows)), NUM_CANDIDATES, len(boxes)
     out: dict[str, np.ndarray] = {
         k: np.full((T, S), v, np.float32 if isinstance(v, float) else (bool if isinstance(v, bool) else np.int32))
@@ -506,4 +509,4 @@ def _pad(rows: list[list[dict]], boxes, box_size, eef_site, home, finger_qadr, g
     return ExpertPlan(num_sub=np.array([len(r) for r in rows], np.int32),
                       **{k: v for k, v in out.items() if k in names},
                       boxes=boxes, box_size=box_size, eef_site=int(eef_site), home=home.astype(np.float32),
-                      finger_qadr=finger_qadr, grip=grip)
+                      finger_qadr=finger_qadr, grip=grip, reach=reach)

@@ -9,6 +9,8 @@ searches the scene's boxes for (`goal`: where the object goes in, where the push
   PICK  0 approach (hover 5 cm above the grasp, gripper aligned)  1 descend  2 close  3 lift (to a carry
         height that clears every box along the way)  4 carry  5 lower (until the object is 1 cm above the
         surface under the target, or stalls on it)  6 release  7 retreat
+        Of the grasp candidates, those that keep the wrist within the arm's comfortable reach (reach.py)
+        at the grasp and at the place win.
   PULL  0 pre-grasp (6 cm in front of the handle, gripper horizontal)  1 insert  2 close  3 pull
         (a carrot 5 cm ahead of the moving handle)  4 release  5 retreat
   PUSH  0 pre-push (closed fingers 10 cm in front of the handle, pointing down and 30 degrees toward the
@@ -33,6 +35,7 @@ import numpy as np
 
 from mjx_tasks.expert import geom_jax as G
 from mjx_tasks.expert import plan as P
+from mjx_tasks.expert import reach as RM
 from mjx_tasks.expert.geometry import GripperGeometry, hand_lead
 
 PICK_PHASES = ("approach", "descend", "close", "lift", "carry", "lower", "release", "retreat")
@@ -49,6 +52,8 @@ SWING_MARGIN = 0.03  # extra carry clearance for an object held off its centre (
 HAND_CLEARANCE = 0.06  # half side of the square around the eef path that the palm must clear when carrying
 CLOSE_STEPS, RELEASE_STEPS = 9, 6
 PROBE_COST = 0.1       # per gripper probe point inside another box: a colliding grasp loses to any free one
+REACH_COST = 10.0      # per metre the wrist would pass the comfortable reach (reach.py) at the grasp, its
+                       # hover or the place: a 1 cm overreach outweighs the grasp search's own cost spread
 TURN_IN_PLACE = 0.6    # rad: larger orientation errors are fixed before moving on
 ALIGNED = 0.15         # rad: orientation error accepted at a waypoint (the OSC keeps ~0.1 rad in some poses)
 PUSH_PITCH = np.radians(30.0)  # PUSH tilts the fingertips toward the drawer so they, not the palm, lead
@@ -79,6 +84,7 @@ class Tables(NamedTuple):
     floor: float
     envelope: jax.Array    # [E, 3] site-frame points filling the hand's outline (INSERT's roof clearance)
     has_insert: bool       # some row is an INSERT: without one the (costly) primitive is left out of the graph
+    reach: RM.ArmReach
 
 
 def probe_points(g: GripperGeometry) -> np.ndarray:
@@ -118,7 +124,7 @@ def tables(plan: P.ExpertPlan, floor: float = 0.0) -> Tables:
     return Tables(arr, plan.eef_site, g, jnp.asarray(g.finger_axis, jnp.float32),
                   jnp.asarray(g.approach, jnp.float32), jnp.asarray(probe_points(g), jnp.float32),
                   jnp.asarray(plan.home, jnp.float32), floor, jnp.asarray(hand_envelope(g), jnp.float32),
-                  bool(np.any(plan.kind == P.INSERT)))
+                  bool(np.any(plan.kind == P.INSERT)), plan.reach)
 
 
 def row(tb: Tables, task: jax.Array, s) -> dict:
@@ -211,8 +217,9 @@ def _choose(tb: Tables, r: dict, ps, ob: Obs, xb: jax.Array, Rb: jax.Array, lead
             ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Grasp candidates in the world: (positions [K, 3], finger axes [K, 3], best index) - best by the
     plan's cost, the yaw change from the current gripper, probe points of the open hand that would sit
-    inside other boxes, a penalty on the candidate that already failed, and with `lead_dir` how far the
-    hand reaches past the object's origin that way (INSERT)."""
+    inside other boxes, how far the wrist would pass the arm's comfortable reach (`_overreach`), a penalty
+    on the candidate that already failed, and with `lead_dir` how far the hand reaches past the object's
+    origin that way (INSERT)."""
     cw = xb + r["cand_pos"] @ Rb.T
     ca = G.horizontal(r["cand_axis"] @ Rb.T)
     cur = tb.home @ tb.site_finger
@@ -223,9 +230,23 @@ def _choose(tb: Tables, r: dict, ps, ob: Obs, xb: jax.Array, Rb: jax.Array, lead
     pen = hit.reshape(K, Q).sum(1)
     cost = r["cand_cost"] + 0.03 * (1.0 - jnp.abs(ca @ cur)) + PROBE_COST * pen + jnp.where(r["cand_ok"], 0.0, 1e3)
     cost = cost + jnp.where((jnp.arange(K) == ps.cand) & (ps.tries > 0), 0.05, 0.0)
+    cost = cost + REACH_COST * _overreach(tb, r, ob, cw, xb)
     if lead_dir is not None:
         cost = cost + P.LEAD_COST * hand_lead(cw - xb, ca, lead_dir, tb.grip.hand_half_len, tb.grip.hand_half_width)
     return cw, ca, jnp.argmin(cost).astype(jnp.int32)
+
+
+def _overreach(tb: Tables, r: dict, ob: Obs, cw: jax.Array, xb: jax.Array) -> jax.Array:
+    """[K] metres the wrist passes the comfortable reach at the worst of each grasp `cw` [K, 3], its hover
+    and, for a PICK, the eef where the grasp puts the object's origin on the target point and above it
+    (the place). Zero for grasps in easy reach: only candidates near the arm's limit are re-ranked."""
+    rc = tb.reach
+    up = jnp.array([0.0, 0.0, HOVER])
+    place = _target_point(r, ob) + (cw - xb)
+    pts = jnp.stack([cw, cw + up, place, place + up], 1)                                   # [K, 4, 3]
+    d = RM.wrist_distance(jnp.asarray(rc.shoulder, jnp.float32), rc.wrist_up, rc.wrist_radius, pts)
+    d = jnp.where((jnp.arange(4) < 2) | (r["kind"] == P.PICK), d, 0.0)
+    return jnp.maximum(d.max(1) - rc.comfortable, 0.0)
 
 
 def _surface(tb: Tables, ob: Obs, ignore: jax.Array, xy: jax.Array, radius, below=jnp.inf) -> jax.Array:
