@@ -90,10 +90,13 @@ class Tables(NamedTuple):
 def probe_points(g: GripperGeometry) -> np.ndarray:
     lat = np.cross(g.approach, g.finger_axis)
     pts = []
+    # Each finger's pad face, mid-thickness and outer face: a thin wall between the rim and the finger
+    # (a drawer's side, met at a slant) can cut the 2.7 cm thick finger clear of its mid line.
     for s in (-1.0, 1.0):
-        for l in (-0.8, 0.0, 0.8):
-            for h in (g.tip + 0.004, 0.5 * (g.tip + g.palm), g.palm - 0.004):
-                pts.append((s * (g.half_open + 0.5 * g.finger_thick), l * g.finger_half_width, h))
+        for f in (0.0, 0.5, 1.0):
+            for l in (-0.8, 0.0, 0.8):
+                for h in (g.tip + 0.004, 0.5 * (g.tip + g.palm), g.palm - 0.004):
+                    pts.append((s * (g.half_open + f * g.finger_thick), l * g.finger_half_width, h))
     for s in np.linspace(-0.95, 0.95, 21):  # 1 cm apart: a 6 mm drawer panel cannot slip between
         for l in (-0.9, 0.0, 0.9):
             # the palm at the grasp, the hand's top, and the corridor the hand lifts through
