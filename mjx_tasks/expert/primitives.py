@@ -7,8 +7,9 @@ the held object's offset and the carry height on entering the lift; INSERT also 
 searches the scene's boxes for (`goal`: where the object goes in, where the push ends).
 
   PICK  0 approach (hover 5 cm above the grasp, gripper aligned)  1 descend  2 close  3 lift (to a carry
-        height that clears every box along the way)  4 carry  5 lower (until the object is 1 cm above the
-        surface under the target, or stalls on it)  6 release  7 retreat
+        height that clears every box along the way)  4 carry (coming down as the boxes it had to clear fall
+        behind)  5 lower (until the object is 1 cm above the surface under the target, or stalls on it)
+        6 release  7 retreat
         Of the grasp candidates, those that keep the wrist within the arm's comfortable reach (reach.py)
         at the grasp and at the place win.
   PULL  0 pre-grasp (6 cm in front of the handle, gripper horizontal)  1 insert  2 close  3 pull
@@ -310,9 +311,11 @@ def _grasp(tb: Tables, r: dict, ps, ob: Obs, lead_dir: jax.Array | None = None) 
                   offset, G.rotation_error(Rg, ob.R), slip)
 
 
-def _carry_height(tb: Tables, r: dict, ob: Obs, gr: _Grasp, goal_xy: jax.Array) -> jax.Array:
-    """The object's bottom 4 cm above every box along the straight path to `goal_xy`, the palm 2 cm above
-    every box within the hand's reach of the eef's path."""
+def _carry_height(tb: Tables, r: dict, ob: Obs, gr: _Grasp, goal_xy: jax.Array, rise: float | None = 0.04
+                  ) -> jax.Array:
+    """The object's bottom 4 cm above every box along the straight path from where it is to `goal_xy`, the
+    palm 2 cm above every box within the hand's reach of the eef's path, and (`rise`) the eef at least that
+    much above where it is."""
     g, ignore, xi, offset = tb.grip, r["excl"], gr.xi, gr.offset
     s = jnp.linspace(0.0, 1.0, 12)[:, None]
     path = xi[:2] * (1 - s) + goal_xy * s
@@ -327,7 +330,8 @@ def _carry_height(tb: Tables, r: dict, ob: Obs, gr: _Grasp, goal_xy: jax.Array) 
                              jnp.clip(hang, above_bottom, above_bottom + SWING_MARGIN), above_bottom)
     surf = jax.vmap(lambda p: _surface(tb, ob, ignore, p, r["radius"] + 0.02))(path).max()
     surf_hand = jax.vmap(lambda p: _surface(tb, ob, ignore, p - offset[:2], HAND_CLEARANCE))(path).max()
-    return jnp.maximum(jnp.maximum(surf + 0.04 + above_bottom, surf_hand + 0.02 - g.palm), ob.eef[2] + 0.04)
+    clear = jnp.maximum(surf + 0.04 + above_bottom, surf_hand + 0.02 - g.palm)
+    return clear if rise is None else jnp.maximum(clear, ob.eef[2] + rise)
 
 
 def _grasp_phases(ps, ob: Obs, gr: _Grasp, anchor: jax.Array, height: jax.Array) -> tuple[list, ...]:
@@ -362,7 +366,11 @@ def pick(tb: Tables, r: dict, ps, ob: Obs, holds: jax.Array) -> Cmd:
     place_z = _surface(tb, ob, r["excl"], target[:2], 0.8 * r["radius"], target[2] + r["target_top"]) + 0.012 \
         + held_above_bottom
     place = jnp.concatenate([place_xy, place_z[None]])
-    carry = jnp.concatenate([place_xy, height[None]])
+    # The carry clears only the boxes still ahead: past an obstacle beside the start (a cabinet next to the
+    # bowl) the hand comes down on its way instead of arriving high over a far target, where a raised hand
+    # means a stretched arm (reach.py) that drifts off the place as it lowers.
+    ahead = _carry_height(tb, r, ob, gr, target[:2], rise=None)
+    carry = jnp.concatenate([place_xy, jnp.minimum(height, ahead)[None]])
     near = lambda p, tol: jnp.linalg.norm(ob.eef - p) < tol  # noqa: E731
     targets, rots, grips, vmax, adv, fails = _grasp_phases(ps, ob, gr, anchor, height)
     adv += [((jnp.linalg.norm(ob.eef[:2] - place_xy) < 0.008) & (t >= 2)) | (t >= 100),

@@ -87,3 +87,23 @@ def test_cpu_expert_places_the_bowl_where_it_used_to_fail(task, inits):
         r = ex.run(i)
         assert r["success"], f"task {task} init {i}: ended in sub-goal {r['sub']} phase {r['phase']} " \
                              f"after {r['tries']} retries"
+
+
+def test_carry_comes_down_once_past_the_boxes_it_cleared():
+    """Task 7, init 24: the lift clears the cabinet beside the stove (the latched height); on the way to
+    the far plate the carry comes down, so the arm does not arrive stretched above it and drift off the
+    place while lowering (with the carry held at the lift height this episode released the bowl 3.5 cm
+    off the plate's centre)."""
+    ex = cpu_expert("libero_spatial", 7)
+    ex.reset(24)
+    lowest, height, success = np.inf, None, False
+    for _, before, cmd, _, atoms, _ in ex.steps(ex.horizon):
+        if int(before.sub) == 0 and int(before.phase) == 4:
+            height = float(before.height)
+            lowest = min(lowest, float(cmd.pos[2]))
+        if atoms.all():
+            success = True
+            break
+    assert height is not None, "the episode never carried"
+    assert lowest < height - 0.05, (lowest, height)
+    assert success
