@@ -113,6 +113,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--out", default=None, help="append one JSON line per episode here")
     p.add_argument("--record", default=None,
                    help="append one JSON line per task (device 'cpu'), e.g. bench/results/expert_cpu.jsonl")
+    p.add_argument("--note", default=None, help="a 'note' field for the --record lines")
     a = p.parse_args(argv)
     tasks = parse_tasks(a.tasks, get_suite(a.suite))
     out = Path(a.out) if a.out else None
@@ -132,7 +133,8 @@ def main(argv: list[str] | None = None) -> None:
         if a.record:
             paths.append_jsonl(a.record, {**_provenance(argv), "suite": a.suite, "task": task, "episodes": len(recs),
                                           "first_init": a.first, "success_rate": n / len(recs),
-                                          "failures": [r["init_index"] for r in recs if not r["success"]]})
+                                          "failures": [r["init_index"] for r in recs if not r["success"]],
+                                          **({"note": a.note} if a.note else {})})
         print(f"{a.suite} task {task}: {n}/{len(recs)} ({time.perf_counter() - t0:.0f} s) "
               f"plan {' -> '.join(ex.plan.subgoal_names(0))}; failures "
               f"{[(r['init_index'], r['sub'], r['phase']) for r in recs if not r['success']]}", flush=True)
