@@ -198,8 +198,8 @@ def export_task(suite: str, index: int, *, force: bool = False) -> Path:
         sdir = paths.scene_dir() / sid
         sdir.mkdir(parents=True, exist_ok=True)
         if not (sdir / "scene.xml").exists():
-            _atomic_write(sdir / "scene.xml", xml)
-            _atomic_write(sdir / "robot.json", json.dumps(robot_spec(env), indent=1))
+            paths.write_atomic(sdir / "scene.xml", xml)
+            paths.write_atomic(sdir / "robot.json", json.dumps(robot_spec(env), indent=1))
         spec = {
             "version": EXPORT_VERSION, "suite": suite, "index": index, "name": info["name"],
             "language": info["language"], "scene": sid, "horizon": get_suite(suite).horizon,
@@ -210,16 +210,10 @@ def export_task(suite: str, index: int, *, force: bool = False) -> Path:
         spec["fixture_poses"] = fixture_poses(env)  # last: it resets the env
         out_dir.mkdir(parents=True, exist_ok=True)
         np.save(out_dir / f"{index:02d}_init.npy", info["init_states"].astype(np.float64))
-        _atomic_write(out, json.dumps(spec, indent=1))
+        paths.write_atomic(out, json.dumps(spec, indent=1))
     finally:
         env.close()
     return out
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
 
 
 def export(suites: list[str], tasks: str | None = None, force: bool = False) -> list[Path]:

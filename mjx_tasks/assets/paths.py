@@ -54,6 +54,13 @@ def enable_jax_cache() -> Path | None:
     return path
 
 
+def write_atomic(path: Path, text: str) -> None:
+    """Write `text` to `path` through a temporary file, so a reader never sees a half-written file."""
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
 def append_jsonl(path: str | Path, record: dict) -> None:
     """Append `record` as one JSON line to `path` (parent folders created): how bench records are kept."""
     import json

@@ -55,12 +55,6 @@ def description_path(suite: str) -> Path:
     return paths.libero_root() / "unions" / f"{suite}.json"
 
 
-def _write(path: Path, text: str) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
-
-
 # ---------------------------------------------------------------------------------------------
 # Merging the exported scene XMLs
 # ---------------------------------------------------------------------------------------------
@@ -239,15 +233,15 @@ def build(suite: str, force: bool = False) -> dict[str, Any]:
     uid = "union_" + export.scene_id(xml).removeprefix("scene_")
     udir = paths.scene_dir() / uid
     udir.mkdir(parents=True, exist_ok=True)
-    _write(udir / "scene.xml", xml)
-    _write(udir / "robot.json", robots.pop())
+    paths.write_atomic(udir / "scene.xml", xml)
+    paths.write_atomic(udir / "robot.json", robots.pop())
     layouts = {sid: own_layout(_own_model(sid)) for sid in dict.fromkeys(sids)}
     info = {"version": UNION_VERSION, "suite": suite, "scene": uid, "objects": order,
             "sites_differing": differing,   # LIBERO placement regions, placed as in the first task
             "tasks": {str(s["index"]): {"scene": s["scene"], "objects": [o for o in s["objects"] if o in order],
                                         **layouts[s["scene"]]} for s in specs}}
     out.parent.mkdir(parents=True, exist_ok=True)
-    _write(out, json.dumps(info))
+    paths.write_atomic(out, json.dumps(info))
     return info
 
 

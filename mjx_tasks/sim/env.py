@@ -156,9 +156,11 @@ class LiberoEnv:
                     raise ValueError(f"fixture body {name!r} of task {task_ids[ti]} not in the scene")
                 self._body_pos[ti, b], self._body_quat[ti, b] = pose["pos"], pose["quat"]
         # In the union scene a world's task also decides which objects are parked (scene_union.task_fields).
-        self._task_fields = {} if union is None else {
-            k: np.stack([scene_union.task_fields(m, union, t)[k] for t in task_ids]).astype(np.float32)
-            for k in ("body_gravcomp", "body_invweight0", "dof_invweight0")}
+        self._task_fields = {}
+        if union is not None:
+            per_task = [scene_union.task_fields(m, union, t) for t in task_ids]
+            self._task_fields = {k: np.stack([f[k] for f in per_task]).astype(np.float32)
+                                 for k in ("body_gravcomp", "body_invweight0", "dof_invweight0")}
         # MJX-warp computes the poses of geoms welded to the world once, when Data is made, and never
         # again; a fixture's static parts (a stove's burner plate, a cabinet's frame) would stay at the
         # template's pose. So every world starts from its task's static geom poses (computed here).
