@@ -13,7 +13,7 @@ Two comparison sections come first, joined from the records and the paper's numb
 - Latency vs the paper: one row per (substrate, scale) of the paper's table or of latency.jsonl; the
   paper's ms, then per device our fastest record of the paper's protocol (full model, i.e. not the
   `prefix` records; bf16; batch 1), with the impl/layout (and tag) that gave it. "-": not measured.
-- Substrates at `sim` scale: one row per (substrate, scale) of policy_success.jsonl. A suite cell pools
+- Substrates at `sim` scale: one row per (substrate, scale, data) of policy_success.jsonl. A suite cell pools
   the row's records of that suite (e.g. seeds), episode-weighted, with the binomial SE sqrt(p(1-p)/n).
   LIBERO-Plus convention: a record whose `suite` is "plus:<suite>" is the LIBERO-Plus grid of <suite>
   (`train.py record-success --suite plus:libero_spatial ...`); a record with an `axis` field is one cell
@@ -168,10 +168,10 @@ def line_runs(numbers: list[int]) -> list[tuple[int, int]]:
     return runs
 
 
-def row_order(key: Key) -> tuple:
-    substrate, scale = key
+def row_order(key: tuple[str, ...]) -> tuple:
+    substrate = key[0]
     rank = paper.SUBSTRATES.index(substrate) if substrate in paper.SUBSTRATES else len(paper.SUBSTRATES)
-    return rank, substrate, scale
+    return rank, *key
 
 
 def markdown_table(header: list[str], rows: list[list[str]]) -> list[str]:
@@ -271,17 +271,22 @@ def suite_order(suite: str) -> tuple:
             SUITE_ORDER.index(base) if base in SUITE_ORDER else len(SUITE_ORDER), base)
 
 
-def group_success(rows: Rows, name: str) -> dict[Key, list[tuple[int, dict]]]:
-    """(substrate, scale) -> its usable records (a success rate over some episodes)."""
-    groups: dict[Key, list[tuple[int, dict]]] = {}
+SuccessKey = tuple[str, str, str]           # (substrate, scale, training data)
+
+
+def group_success(rows: Rows, name: str) -> dict[SuccessKey, list[tuple[int, dict]]]:
+    """(substrate, scale, data) -> its usable records (a success rate over some episodes). Policies trained on
+    different data are different rows: pooling them would mix two experiments."""
+    groups: dict[SuccessKey, list[tuple[int, dict]]] = {}
     for number, r in rows:
         if isinstance(r.get("success_rate"), (int, float)) and isinstance(r.get("episodes"), int) and r["episodes"]:
-            groups.setdefault((str(r.get("substrate")), str(r.get("scale"))), []).append((number, r))
+            key = (str(r.get("substrate")), str(r.get("scale")), str(r.get("data", "-")))
+            groups.setdefault(key, []).append((number, r))
     for key, recs in groups.items():       # a grid given both as one summary and as cells would count twice
         summaries = {r["suite"] for _, r in recs if "axis" not in r and str(r.get("suite", "")).startswith("plus:")}
         cells = {suite_of(r) for _, r in recs if "axis" in r}
         if summaries & cells:
-            raise SystemExit(f"{name}: {key[0]} {key[1]}: {sorted(summaries & cells)} given both as a grid record "
+            raise SystemExit(f"{name}: {' '.join(key)}: {sorted(summaries & cells)} given both as a grid record "
                              "and as axis records (it would count twice)")
     return groups
 
@@ -310,7 +315,7 @@ def render_substrates(rows: Rows | None, latency_rows: Rows, name: str = "policy
     suites = sorted({suite_of(r) for recs in groups.values() for _, r in recs}, key=suite_order)
     has_plus = any(s.startswith("plus:") for s in suites)
     best = best_latency(latency_rows)
-    header = ["substrate", "scale", *(f"{s} %" for s in suites), *(["LIBERO-Plus pooled %"] if has_plus else []),
+    header = ["substrate", "scale", "data", *(f"{s} %" for s in suites), *(["LIBERO-Plus pooled %"] if has_plus else []),
               "latency ms", "train min", "paper LIBERO-Plus % (l/l/l)", "records"]
     table = []
     for key in sorted(groups, key=row_order):
@@ -319,19 +324,19 @@ def render_substrates(rows: Rows | None, latency_rows: Rows, name: str = "policy
         if has_plus:
             cells.append(success_cell([r for r in recs if suite_of(r).startswith("plus:")]))
         devices = [d for d, _ in Counter(str(r.get("device")) for r in recs).most_common()]
-        lat = joined_latency(best, key, devices)
+        lat = joined_latency(best, key[:2], devices)
         lat_text = "-" if lat is None else latency_cell(latency_name, lat[1], with_layout=False) + (
             "" if lat[0] in devices else f" on {lat[0]}")
         minutes = sorted({format_value(r.get("train_minutes")) for r in recs})
         anchor = paper.plus_at_anchor(key[0])
         links = ", ".join(link(name, a, b) for a, b in line_runs([n for n, _ in groups[key]]))
-        table.append([key[0], key[1], *cells, lat_text, ", ".join(minutes),
+        table.append([*key, *cells, lat_text, ", ".join(minutes),
                       "-" if anchor is None else f"{anchor:.1f}", links])
     lines = [title, "",
              f"Ours from [`{name}`](results/{name}) at the row's scale (`sim`: effvla_jax/scales.py); the paper's "
              f"column is its V = L = A = l model ({paper.HARDWARE}, bench/paper.py): compare orderings, not levels. "
-             "Cells: success % ± binomial SE sqrt(p(1-p)/n) in points (episodes), episode-weighted over the row's "
-             "records of that suite. `plus:<suite>`: the LIBERO-Plus grid of that suite; pooled: over all of them. "
+             "One row per (substrate, scale, training data); cells: success % ± binomial SE sqrt(p(1-p)/n) in points "
+             "(episodes), episode-weighted over the row's records of that suite. `plus:<suite>`: the LIBERO-Plus grid of that suite; pooled: over all of them. "
              f"Latency: fastest bf16 batch-1 full-model record in [`{latency_name}`](results/{latency_name}) at the "
              "same (substrate, scale), on the success records' device unless named.", ""]
     if not table:

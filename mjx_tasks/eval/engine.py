@@ -286,7 +286,7 @@ def run(cfg: EngineConfig, policy_factory: PolicyFactory, store: grid_lib.Result
             summary, trace = out
             summary = jax.tree.map(np.asarray, summary)
             t2 = time.perf_counter()
-            check_batch(summary, rt.policy.name)
+            check_batch(summary, rt.policy.name, rt.env.config)
             wall = t2 - t1
             stats["compile_s"] += prep.compile_s
             stats["compile_overlapped_s"] += prep.compile_s if prep.prefetched else 0.0

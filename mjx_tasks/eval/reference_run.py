@@ -167,7 +167,7 @@ def _run_chunk(c: Chunk, axes: list[str], size: int, table: ReferenceTable, cfg:
     summary, _ = fn(*args)
     summary = jax.tree.map(np.asarray, summary)
     wall = time.perf_counter() - t1
-    check_batch(summary, rt.policy.name)
+    check_batch(summary, rt.policy.name, rt.env.config)
     steps = summary["t"][:len(worlds)]
     stats["compile_s"] += t1 - t0
     stats["rollout_s"] += wall

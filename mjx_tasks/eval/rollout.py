@@ -22,7 +22,7 @@ import numpy as np
 
 from mjx_tasks.assets.progress import Progress
 from mjx_tasks.sim.batched import BatchedEnv
-from mjx_tasks.sim.env import ACTION_DIM, State
+from mjx_tasks.sim.env import ACTION_DIM, EnvConfig, State, overflow_message
 from mjx_tasks.sim.policy import PolicySpec, policy_obs, query
 
 
@@ -98,9 +98,7 @@ def run_episodes(benv: BatchedEnv, policy: PolicySpec, jobs: list[tuple[int, int
                 break
         overflow = np.asarray(state.metrics["overflow"])
         if overflow.any():
-            bad = np.flatnonzero(overflow)
-            raise RuntimeError(f"MJX-warp buffer overflow (bits {sorted(set(overflow[bad].tolist()))}) in world(s) "
-                               f"{bad[:10].tolist()}: raise EnvConfig.contacts_per_world / constraints_per_world")
+            raise RuntimeError(overflow_message(overflow, benv.env.config))
         if np.asarray(state.error).any():
             bad = np.flatnonzero(np.asarray(state.error))
             raise ValueError(f"policy {policy.name!r} sent non-finite actions to world(s) {bad.tolist()}")
@@ -205,13 +203,11 @@ def over_devices(program: Callable, devices: list) -> Callable:
     return jax.jit(sharded)   # worlds must split evenly: N = D * (worlds per device)
 
 
-def check_batch(summary: dict, name: str) -> None:
+def check_batch(summary: dict, name: str, config: EnvConfig) -> None:
     """Host checks after a batch: lost contacts / constraints and non-finite actions raise, naming worlds."""
     overflow = np.asarray(summary["overflow"])
     if overflow.any():
-        bad = np.flatnonzero(overflow)
-        raise RuntimeError(f"MJX-warp buffer overflow (bits {sorted(set(overflow[bad].tolist()))}) in world(s) "
-                           f"{bad[:10].tolist()}: raise EnvConfig.contacts_per_world / constraints_per_world")
+        raise RuntimeError(overflow_message(overflow, config))
     err = np.asarray(summary["error"])
     if err.any():
         raise ValueError(f"policy {name!r} sent non-finite actions to world(s) {np.flatnonzero(err)[:10].tolist()}")

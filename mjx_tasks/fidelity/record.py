@@ -33,7 +33,7 @@ from mjx_tasks.assets.tasks import load_task
 from mjx_tasks.expert import expert
 from mjx_tasks.sim import predicates
 from mjx_tasks.sim.batched import BatchedEnv
-from mjx_tasks.sim.env import EnvConfig, LiberoEnv
+from mjx_tasks.sim.env import EnvConfig, LiberoEnv, overflow_message
 from mjx_tasks.sim.policy import policy_obs, query, random_policy, zero_policy
 
 FORMAT = "effvla-fidelity-record/1"
@@ -198,8 +198,7 @@ def record_scene(suite: str, jobs: Sequence[tuple[int, int]], *, steps: int | No
             log(f"[fidelity record] {suite}: step {done_steps}/{cap}, {int((first >= 0).sum())}/{n} succeeded, "
                 f"{time.perf_counter() - t0:.0f} s")
     if np.asarray(state.metrics["overflow"]).any():
-        bad_w = np.flatnonzero(np.asarray(state.metrics["overflow"]))
-        raise RuntimeError(f"MJX-warp buffer overflow in world(s) {bad_w.tolist()}: raise EnvConfig.contacts_per_world")
+        raise RuntimeError(overflow_message(state.metrics["overflow"], benv.env.config))
     cat = {k: np.concatenate([np.asarray(r[k]) for r in rows]) for k in rows[0]}   # [1 + steps, N, ...]
     # A world sent a non-finite action at step r (row r): its episode keeps steps 1 .. r-1, flagged, and the
     # batch's other episodes are kept (replay skips flagged ones: their outcome is cut off).

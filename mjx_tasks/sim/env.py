@@ -33,9 +33,23 @@ from mjx_tasks.sim.perturbation import Perturbation
 from mjx_tasks.sim.precision import full_f32
 
 ACTION_DIM = 7
-# MuJoCo-Warp OverflowType bits that mean lost contacts or constraints: NEFC 1, NJMAX_NNZ 2,
-# BROADPHASE 4, NARROWPHASE 8, CCD 16 (ITERATIONS / LS_ITERATIONS only say a solver limit was reached).
-OVERFLOW_MASK = 1 | 2 | 4 | 8 | 16
+# MuJoCo-Warp OverflowType bits that mean lost contacts or constraints, and the EnvConfig field that sizes
+# each buffer (ITERATIONS / LS_ITERATIONS only say a solver limit was reached, so they are not kept).
+OVERFLOW_BITS = {1: ("NEFC", "constraints_per_world"), 2: ("NJMAX_NNZ", "constraints_per_world"),
+                 4: ("BROADPHASE", "contacts_per_world"), 8: ("NARROWPHASE", "contacts_per_world"),
+                 16: ("CCD", "contacts_per_world")}
+OVERFLOW_MASK = sum(OVERFLOW_BITS)
+
+
+def overflow_message(overflow: np.ndarray, config: "EnvConfig") -> str:
+    """One line for worlds whose sticky overflow bits are set: which buffer, which worlds, what to raise."""
+    overflow = np.asarray(overflow)
+    bad = np.flatnonzero(overflow)
+    bits = int(np.bitwise_or.reduce(overflow[bad]))
+    hit = [(name, field) for bit, (name, field) in OVERFLOW_BITS.items() if bits & bit]
+    fields = sorted({f"{field} (now {getattr(config, field)})" for _, field in hit})
+    return (f"MJX-warp buffer overflow ({', '.join(name for name, _ in hit)}) in {bad.size} world(s), first "
+            f"{bad[:10].tolist()}: results would be wrong; raise EnvConfig.{' and '.join(fields)}")
 
 
 @dataclass(frozen=True)
@@ -44,10 +58,13 @@ class EnvConfig:
     tasks: tuple[int, ...] | None = None          # None = all tasks of the suite
     edits: scene.SceneEdits = scene.DEFAULT_EDITS
     settle_steps: int = SETTLE_STEPS
-    # MJX-warp buffer sizes. CPU MuJoCo over grasp-and-lift probes on 24 episodes of the four suites peaks
-    # at 187 contacts and 570 constraint rows per world; overflows are detected (State.metrics["overflow"]).
+    # MJX-warp buffer sizes; overflows are detected (State.metrics["overflow"], overflow_message). The
+    # contact buffer is pooled over worlds (naconmax = contacts_per_world * N), the constraint buffer is per
+    # world, and the scenes' elliptic cones give each contact condim (3-4) rows: so one world with a pile of
+    # contacts (a learned policy pressing into clutter) can run out of rows while the pool has room. njmax
+    # leaves rows for twice the mean contact share at 4 rows each (the solver's cost follows nefc, not njmax).
     contacts_per_world: int = 256                 # naconmax / nworld
-    constraints_per_world: int = 768              # njmax
+    constraints_per_world: int = 2048             # njmax
     # Reproduce robosuite's stale controller state on the first step after a state load (see
     # physics_step); False gives the controller the true state from the start.
     reference_first_step: bool = True
