@@ -5,7 +5,8 @@ Needs torch + transformers (the `dev` extra); the effvla_jax package never impor
     python tools/make_parity_fixtures.py [--out tests/fixtures/parity] [--seed 0]
 
 Writes one directory per model (config.json + model.safetensors via save_pretrained, plus
-io.npz with inputs and expected outputs) and resize.npz (torch's antialiased bilinear resize on
+io.npz with inputs and expected outputs; siglip_crop is a SigLIP whose image size is not a
+multiple of its patch size) and resize.npz (torch's antialiased bilinear resize on
 a few up/down-scaling cases), and meta.json with the library versions. Every parameter is
 re-randomised after construction: HF init zeroes biases and sets norm gains to 1, which would
 hide bugs such as a dropped bias or an ignored norm weight.
@@ -39,6 +40,11 @@ QWEN_VARIANTS = {
 SIGLIP_CFG = dict(hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=4,
                   image_size=32, patch_size=8, num_channels=3, layer_norm_eps=1e-6,
                   hidden_act="gelu_pytorch_tanh", vision_use_head=True)
+# image 30 at patch 4: a 7x7 grid with 2 leftover pixel rows / columns, the layout of
+# siglip-so400m-patch14-384 (384 = 27 * 14 + 6) in small
+SIGLIP_CROP_CFG = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=4,
+                       image_size=30, patch_size=4, num_channels=3, layer_norm_eps=1e-6,
+                       hidden_act="gelu_pytorch_tanh", vision_use_head=True)
 SIGLIP2_CFG = dict(hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=4,
                    patch_size=4, num_channels=3, num_patches=16, layer_norm_eps=1e-6,
                    hidden_act="gelu_pytorch_tanh", vision_use_head=True)
@@ -105,15 +111,23 @@ def _tower(model: torch.nn.Module) -> torch.nn.Module:
     return getattr(model, "vision_model", model)
 
 
-def make_siglip(out: str, gen: torch.Generator) -> None:
-    cfg = SiglipVisionConfig(**SIGLIP_CFG)
+def make_siglip(out: str, gen: torch.Generator, name: str = "siglip", kw: dict = SIGLIP_CFG) -> None:
+    cfg = SiglipVisionConfig(**kw)
     cfg._attn_implementation = "eager"
     model = SiglipVisionModel(cfg).eval()
     rerandomise(model, gen)
-    d = os.path.join(out, "siglip")
+    d = os.path.join(out, name)
     model.save_pretrained(d, safe_serialization=True)
-    S = cfg.image_size
+    S, P = cfg.image_size, cfg.patch_size
     pixels = 2 * torch.rand(2, 3, S, S, generator=gen) - 1
+    if S % P:
+        # a third image: the first with its leftover strip (beyond the last whole patch) redrawn
+        # large, so the fixture itself shows transformers ignores those pixels
+        keep = S // P * P
+        extra = pixels[:1].clone()
+        extra[..., keep:, :] = 5 * torch.randn(extra[..., keep:, :].shape, generator=gen)
+        extra[..., :, keep:] = 5 * torch.randn(extra[..., :, keep:].shape, generator=gen)
+        pixels = torch.cat([pixels, extra])
     outs, handles = layer_output_hooks(_tower(model).encoder.layers)
     with torch.no_grad():
         res = model(pixel_values=pixels)
@@ -184,9 +198,11 @@ def generate(out: str, seed: int = 0) -> None:
     make_siglip(out, gen)
     make_siglip2(out, gen)
     make_resize(out, gen)
+    # last, so the generator stream of the fixtures above is unchanged
+    make_siglip(out, gen, "siglip_crop", SIGLIP_CROP_CFG)
     meta = {"torch": torch.__version__, "transformers": transformers.__version__,
             "numpy": np.__version__, "python": sys.version.split()[0], "seed": seed,
-            "models": [*QWEN_VARIANTS, "siglip", "siglip2"], "attn_implementation": "eager"}
+            "models": [*QWEN_VARIANTS, "siglip", "siglip2", "siglip_crop"], "attn_implementation": "eager"}
     with open(os.path.join(out, "meta.json"), "w") as f:
         json.dump(meta, f, indent=2)
         f.write("\n")
