@@ -131,6 +131,37 @@ def test_siglip_fixed_resolution_matches_transformers(prefix):
 
 
 @pytest.mark.parametrize("prefix", [False, True])
+def test_siglip_image_size_not_a_multiple_of_patch_size_matches_transformers(prefix):
+    """30 px at patch 4 (so400m-patch14-384's layout in small): transformers' stride-4 conv gives a
+    7x7 grid and drops the last 2 pixel rows / columns; a loader that refused the config, padded a
+    partial patch or cropped the wrong side fails here."""
+    d = os.path.join(FIX, "siglip_crop")
+    cfg = V.config_from_hf(read_config(d))
+    assert cfg.image_size % cfg.patch_size == 2 and cfg.grid_size == 7
+    # HF's own position table has 49 rows: the floor grid, not a ceil / padded one
+    assert load_checkpoint(d)["embeddings.position_embedding.weight"].shape == (49, cfg.hidden_size)
+    e = check_siglip(d, prefix=prefix)
+    assert e["last_hidden"] < ATOL and e["pooled"] < ATOL, e
+    assert e["scale"] > 1.0, e  # not a degenerate reference
+
+    io = np.load(os.path.join(d, "io.npz"))
+    px, keep = io["pixel_values"], 28
+    # image 2 is image 0 with only the leftover strip redrawn (large): transformers ignores it ...
+    diff = np.any(px[0] != px[2], axis=-1)
+    assert diff[keep:].all() and diff[:, keep:].all() and not diff[:keep, :keep].any()
+    np.testing.assert_array_equal(io["last_hidden"][0], io["last_hidden"][2])
+    # ... and so do we, while the last kept pixel row does count
+    params = V.params_from_hf(_unprefixed(dict(load_checkpoint(d))), cfg)
+    x, pooled = VIS(params, cfg, px)
+    assert x.shape == (3, 49, cfg.hidden_size)
+    np.testing.assert_array_equal(x[0], x[2])
+    np.testing.assert_array_equal(pooled[0], pooled[2])
+    edge = px[:1].copy()
+    edge[:, keep - 1] += 1.0
+    assert _maxerr(VIS(params, cfg, edge)[0][0], x[0]) > 1e-3
+
+
+@pytest.mark.parametrize("prefix", [False, True])
 def test_siglip2_naflex_matches_transformers(prefix):
     e = check_siglip2(os.path.join(FIX, "siglip2"), prefix=prefix)
     assert e["patchify"] == 0.0, e
@@ -156,7 +187,7 @@ def test_fixture_layout():
     assert "lm_head.weight" not in load_checkpoint(os.path.join(FIX, "qwen2_tied"))
     assert "lm_head.weight" in load_checkpoint(os.path.join(FIX, "qwen2_untied"))
     # every parameter was re-randomised: no zero biases, no unit norm gains
-    for name in ("qwen2_tied", "siglip2"):
+    for name in ("qwen2_tied", "siglip2", "siglip_crop"):
         for k, v in load_checkpoint(os.path.join(FIX, name)).items():
             v = np.asarray(v, np.float32)
             assert not np.all(v == 0) and not np.all(v == 1), k
@@ -186,6 +217,8 @@ def test_live_regenerated_models_match(tmp_path):
     assert e["last_hidden"] < ATOL and e["pooled"] < ATOL, e
     e = check_siglip2(str(tmp_path / "siglip2"))
     assert e["last_hidden"] < ATOL and e["pooled"] < ATOL and e["patchify"] == 0.0, e
+    e = check_siglip(str(tmp_path / "siglip_crop"))
+    assert e["last_hidden"] < ATOL and e["pooled"] < ATOL, e
     assert check_resize(str(tmp_path / "resize.npz")) < 1e-5
 
 
