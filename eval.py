@@ -64,6 +64,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     g.add_argument("--instructions", default="reference", choices=["reference", "clean"],
                    help="--protocol libero-plus: the reference's instructions (name suffixes, rewrites) or LIBERO's")
     g.add_argument("--table", default=None, help="--protocol libero-plus: the imported task table (default: the cache's)")
+    g.add_argument("--max-tasks", type=int, default=None, metavar="N",
+                   help="--protocol libero-plus: only the first N reference tasks of each (suite, axis), in the "
+                        "table's order (a rehearsal; its Total is not the benchmark's)")
     g.add_argument("--suites", default=None, help="comma list or 'all' (default: the 4 LIBERO eval suites)")
     g.add_argument("--suite", default=None, help="one suite (same as --suites SUITE)")
     g.add_argument("--axes", default=None,
@@ -78,7 +81,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                    help="episodes per (suite, axis, level) cell, spread over the tasks (default 70; unperturbed: "
                         "50 per task)")
     g.add_argument("--episodes", type=int, default=None, help="episodes per task (sets --episodes-per-cell)")
-    g.add_argument("--tasks", default=None, help="task indices, e.g. '0,2,5-9' (default: all)")
+    g.add_argument("--tasks", default=None, help="task indices, e.g. '0,2,5-9' (default: all); with --protocol "
+                   "libero-plus the reference tasks whose base is one of these LIBERO tasks")
     g.add_argument("--max-steps", type=int, default=None, help="cap on control steps (default: suite horizon)")
     pp = p.add_argument_group("policy")
     pp.add_argument("--policy", default="expert",
@@ -95,6 +99,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                    help="run libero_object's tasks in its union scene: one batch and one program for the suite "
                         "instead of one per task (mjx_tasks.assets.scene_union)")
     r.add_argument("--max-worlds", type=int, default=None, help="worlds per batch (default 4096 on GPU, 2 on CPU)")
+    r.add_argument("--contacts-per-world", type=int, default=None, metavar="N",
+                   help="MJX-warp contact buffer per world, pooled over a batch (default 256 on GPU; 512 on CPU, "
+                        "where the scenes built for layout peak above 256 while they settle)")
     r.add_argument("--worlds", type=int, default=None, help=argparse.SUPPRESS)   # old name of --max-worlds
     r.add_argument("--devices", type=int, default=None, help="local devices to split worlds over (default: all)")
     r.add_argument("--name", default=None, help="run directory runs/<name> (default from grid, policy and seed)")
@@ -116,6 +123,17 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
 
     multihost.add_flags(p)   # --coordinator, --num-processes, --process-id: the cells split over processes
     return p.parse_args(argv)
+
+
+CPU_CONTACTS_PER_WORLD = 512   # the CPU backend's settle in the distractor scenes peaks at 256-320 (1 world)
+
+
+def contacts_per_world(a: argparse.Namespace, gpu: bool) -> int | None:
+    """--contacts-per-world, else None (EnvConfig's 256) on GPU and CPU_CONTACTS_PER_WORLD on CPU. The buffer's
+    size changes no result, only whether contacts are lost (which raises), so it is not in result_config."""
+    if a.contacts_per_world is not None and a.contacts_per_world < 1:
+        raise ValueError(f"--contacts-per-world must be >= 1, got {a.contacts_per_world}")
+    return a.contacts_per_world or (None if gpu else CPU_CONTACTS_PER_WORLD)
 
 
 def resolve_grid(a: argparse.Namespace, gpu: bool) -> dict:
@@ -300,6 +318,8 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
     from effvla_jax import multihost
 
     multihost.setup(a, "eval.py")   # before anything touches a JAX backend
+    if a.protocol != "libero-plus" and a.max_tasks is not None:
+        raise SystemExit("eval.py: --max-tasks belongs to --protocol libero-plus (bands: --tasks, --episodes)")
     if a.protocol == "libero-plus":
         if a.union_scenes:
             raise SystemExit("eval.py: --union-scenes is for --protocol bands (the reference protocol runs each "
@@ -309,6 +329,7 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
     gpu = _on_gpu()
     try:
         g = resolve_grid(a, gpu)
+        contacts = contacts_per_world(a, gpu)
         factory, fmt = policy_factory(a.policy, a.obs_format, a.replan, a.seed)
     except (ValueError, KeyError, FileNotFoundError) as e:
         raise SystemExit(f"eval.py: {e}") from None
@@ -352,7 +373,7 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
                               video_dir=store.root / "videos" if a.video else None, rerun=rr,
                               show_progress=not a.quiet, time_budget=a.time_budget,
                               prefetch=not a.no_prefetch, process_id=proc, num_processes=n_proc,
-                              union_scenes=a.union_scenes)
+                              union_scenes=a.union_scenes, contacts_per_world=contacts)
     extra = {"policy": a.policy, "seed": a.seed, "config_hash": grid.config_hash(result_config),
              "device": config["device"], "git_commit": config["git_commit"], "date": config["date"],
              "process": proc, "processes": n_proc}
@@ -403,7 +424,7 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
 def reference_protocol(a: argparse.Namespace, argv: list[str], runtimes: dict | None) -> dict:
     """`--protocol libero-plus`: every task of the imported reference table once (mjx_tasks/eval/reference_run)."""
     from mjx_tasks.assets.paths import git_commit
-    from mjx_tasks.assets.suites import EVAL_SUITES
+    from mjx_tasks.assets.suites import EVAL_SUITES, get_suite, parse_tasks
     from mjx_tasks.eval import bench_records, engine, grid, reference_run
     from perturbations.reference import load_table, scoring
 
@@ -415,36 +436,48 @@ def reference_protocol(a: argparse.Namespace, argv: list[str], runtimes: dict | 
         if jax.process_count() > 1:
             raise ValueError("--protocol libero-plus runs in one process (its chunks are not split across "
                              "processes yet); drop --num-processes")
-        if a.episodes is not None or a.episodes_per_cell is not None or a.tasks is not None or a.levels != "1-5":
-            raise ValueError("--protocol libero-plus runs each reference task once: --episodes, --episodes-per-cell, "
-                             "--tasks and --levels belong to --protocol bands")
+        if a.episodes is not None or a.episodes_per_cell is not None or a.levels != "1-5":
+            raise ValueError("--protocol libero-plus runs each reference task once: --episodes, --episodes-per-cell "
+                             "and --levels belong to --protocol bands")
+        if a.max_tasks is not None and a.max_tasks < 1:
+            raise ValueError(f"--max-tasks must be >= 1, got {a.max_tasks}")
         table = load_table(a.table)
         suites = grid.parse_suites(a.suites or a.suite or ",".join(EVAL_SUITES))
         axes = [x.strip() for x in a.axes.split(",") if x.strip()] if a.axes and a.axes != "all" else None
+        # --tasks: base tasks, the same indices in every suite (checked against each)
+        bases = sorted({t for s in suites for t in parse_tasks(a.tasks, get_suite(s))}) if a.tasks else None
         factory, fmt = policy_factory(a.policy, a.obs_format, a.replan, a.seed)
         max_worlds = a.max_worlds or a.worlds or (4096 if gpu else 2)
         if max_worlds < 1:
             raise ValueError(f"--max-worlds must be >= 1, got {max_worlds}")
-        plan, _ = reference_run.chunks(table, suites, axes, max_worlds)
+        contacts = contacts_per_world(a, gpu)
+        plan, _ = reference_run.chunks(table, suites, axes, max_worlds, bases, a.max_tasks)
+        if not plan:
+            raise ValueError(f"no reference task of {', '.join(suites)} matches --axes/--tasks")
     except (ValueError, KeyError, FileNotFoundError) as e:
         raise SystemExit(f"eval.py: {e}") from None
     render = a.render_size or (fmt.size if fmt else 128)
+    subset = (f"-t{a.tasks}" if bases else "") + (f"-n{a.max_tasks}" if a.max_tasks else "")
     name = a.name or _label(f"ref-{'_'.join(s.removeprefix('libero_') for s in suites)}"
-                            f"{'-' + '_'.join(axes) if axes else ''}-{a.instructions}-{a.policy}-s{a.seed}")
+                            f"{'-' + '_'.join(axes) if axes else ''}{subset}-{a.instructions}-{a.policy}-s{a.seed}")
     store = grid.ResultStore(Path(a.runs_dir) / name)
     result_config = {"protocol": "libero-plus", "table": str(table.path), "table_source": table.source,
                      "suites": suites, "axes": axes, "policy": a.policy, "seed": a.seed, "max_steps": a.max_steps,
                      "instructions": a.instructions, "replan": a.replan, "render_size": render,
                      "obs_format": fmt.name if fmt else None, "max_worlds": max_worlds, "devices": a.devices}
+    if bases or a.max_tasks:   # only when set: a full run's config (and run directory) stays as it was
+        result_config.update(bases=bases, max_tasks=a.max_tasks)
     config = {"result_config": result_config, "command": "python eval.py " + " ".join(argv),
               "git_commit": git_commit(), "device": _device_name(), "date": datetime.date.today().isoformat()}
     store.open(config)
     cfg = engine.EngineConfig(cells=[], seed=a.seed, max_steps=a.max_steps, max_worlds=max_worlds, devices=a.devices,
-                              render_size=render, show_progress=not a.quiet, time_budget=a.time_budget)
+                              render_size=render, show_progress=not a.quiet, time_budget=a.time_budget,
+                              contacts_per_world=contacts)
     extra = {"policy": a.policy, "seed": a.seed, "config_hash": grid.config_hash(result_config),
              **{k: config[k] for k in ("device", "git_commit", "date")}}
     try:
-        out = reference_run.run(table, suites, axes, cfg, factory, store, extra, a.instructions, runtimes)
+        out = reference_run.run(table, suites, axes, cfg, factory, store, extra, a.instructions, runtimes,
+                                bases=bases, per_axis=a.max_tasks)
     except KeyboardInterrupt:
         raise SystemExit(f"\neval.py: interrupted; {len(store.finished())} batch(es) saved in {store.root}; run the "
                          "same command to resume") from None
@@ -459,9 +492,15 @@ def reference_protocol(a: argparse.Namespace, argv: list[str], runtimes: dict | 
     summary = {"run_dir": str(store.root), "protocol": "libero-plus", "policy": a.policy, "seed": a.seed,
                "tasks": total.tasks, "tasks_planned": sum(len(c.tasks) for c in plan), "successes": total.successes,
                "success_rate": total.rate, "by_suite": {k: v.rate for k, v in scores.by_suite.items()},
-               "by_axis": {k: v.rate for k, v in scores.by_axis.items()}, **stats,
+               "by_axis": {k: v.rate for k, v in scores.by_axis.items()},
+               "by_axis_tasks": {k: v.tasks for k, v in scores.by_axis.items()}, **stats,
                "env_steps_per_s": stats["env_steps"] / stats["rollout_s"] if stats["rollout_s"] else None,
-               "total_wall_s": time.perf_counter() - t_start,
+               "total_wall_s": time.perf_counter() - t_start, "gpu_mem_gb": _gpu_mem_gb(), "suites": suites,
+               "max_worlds": max_worlds, **({"bases": bases, "max_tasks": a.max_tasks} if subset else {}),
+               # over every finished chunk, this invocation's and earlier (resumed) ones
+               "grid_rollout_s": sum(r["wall_s"] for r in out["records"]),
+               "grid_compile_s": sum(r["compile_s"] for r in out["records"]),
+               "grid_env_steps": sum(r["env_steps"] for r in out["records"]),
                **{k: config[k] for k in ("command", "git_commit", "device", "date")}}
     _write_json(store.root / "summary.json", summary)
     if a.out:

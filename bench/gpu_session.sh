@@ -2,10 +2,13 @@
 # The GPU measurements of a device session, in parts that each fit one device call (<= 10 min):
 #   bash bench/gpu_session.sh unpack profile:4096 env:4096 expert:libero_spatial plus:libero_spatial latency:all cache
 #   bash bench/gpu_session.sh latency:layouts latency:trace     # JAX only: needs no payload
-# Results are appended as JSON lines under $RESULTS (default $OUT, else /tmp/results).
+#   bash bench/gpu_session.sh unpack refplus:libero_spatial      # the reference's task list (--protocol libero-plus)
+# Results are appended as JSON lines under $RESULTS (default $OUT, else /tmp/results); run directories go
+# under $RUNS (default /tmp/runs, which outlives a call while the machine stays warm).
 # Needs the payload install of ../shared/device/README.md (PYTHONPATH=/tmp/site:$PWD) and the .carry packs.
 set -uo pipefail
 RESULTS=${RESULTS:-${OUT:-/tmp/results}}
+RUNS=${RUNS:-/tmp/runs}
 mkdir -p "$RESULTS"
 export PYTHONUNBUFFERED=1
 cd "$(dirname "$0")/.."
@@ -33,6 +36,19 @@ for part in "$@"; do
               --quiet --runs-dir /tmp/runs --name "plus-expert-${part#plus:}${TASKS:+-$TASKS}" --bench-record "$RESULTS/eval_grid.jsonl" \
               --time-budget 420
             cp -r "/tmp/runs/plus-expert-${part#plus:}${TASKS:+-$TASKS}" "$RESULTS/" ;;
+    # refplus:SUITE: the expert on the reference's own task list of SUITE (every LIBERO-Plus task once, init state
+    # 0; docs/perturbations.md "Two protocols"), from the packs of `python -m mjx_tasks.eval.carry pack --protocol
+    # libero-plus` (table + bundles). Resumable: it starts no new scene after REFPLUS_BUDGET s (default 400), and
+    # the same part again skips finished scenes; the record in eval_grid.jsonl is complete when its tasks ==
+    # tasks_planned. TASKS restricts to those base tasks (their own run directory and record); REFPLUS_FLAGS adds
+    # flags (the CPU rehearsal: --max-tasks 1 --max-steps 8 --table ...). Per-task results come back as
+    # refplus-expert-SUITE_cells.jsonl and the axis table as refplus-expert-SUITE_tables.md.
+    refplus:*) s=${part#refplus:}; name="refplus-expert-${s}${TASKS:+-${TASKS//,/_}}"
+               python eval.py --protocol libero-plus --policy expert --suites "$s" ${TASKS:+--tasks $TASKS} --quiet \
+                 --runs-dir "$RUNS" --name "$name" --bench-record "$RESULTS/eval_grid.jsonl" \
+                 --time-budget "${REFPLUS_BUDGET:-400}" ${REFPLUS_FLAGS:-} || exit 1
+               cp "$RUNS/$name/cells.jsonl" "$RESULTS/${name}_cells.jsonl" &&
+                 cp "$RUNS/$name/tables.md" "$RESULTS/${name}_tables.md" ;;
     # fidelity:SUITE: the expert recorded in MJX (TASKS, default 0-9; INIT, default 2) for a CPU replay here
     # (python eval.py fidelity replay $RESULTS/fid_SUITE.npz on the machine with LIBERO installed).
     fidelity:*) python eval.py fidelity record --suite "${part#fidelity:}" --tasks "${TASKS:-0-9}" --init "${INIT:-2}" \

@@ -148,6 +148,8 @@ def cell(axis: str, key: jax.Array, level: int, scene: base.SceneInfo, tasks: An
         if flat.shape != (len(tasks), 1 + scene.mj_model.nq + scene.mj_model.nv):
             raise ValueError(f"init_states must be [{len(tasks)}, {1 + scene.mj_model.nq + scene.mj_model.nv}], "
                              f"got {flat.shape}")
+        if level == 0 and hasattr(obj, "resolved_identity"):
+            return obj.resolved_identity(pert, scene)      # known without resolving (layout: nothing moves)
         pert = jax.vmap(lambda p, t, s: obj.resolve(p, scene, t, s))(pert, jnp.asarray(tasks, jnp.int32), flat)
     return pert
 

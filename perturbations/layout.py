@@ -87,6 +87,9 @@ class Layout:
     def resolve(self, pert: Perturbation, scene: SceneInfo, task: jax.Array, init_state: jax.Array) -> Perturbation:
         return resolve(pert, scene, task, init_state)
 
+    def resolved_identity(self, pert: Perturbation, scene: SceneInfo) -> Perturbation:
+        return resolved_identity(pert, scene)
+
 
 def _perturbation(scene: SceneInfo, key: jax.Array, radius, count) -> Perturbation:
     return Perturbation(qpos_delta=jnp.zeros(scene.mj_model.nq, jnp.float32),
@@ -190,6 +193,17 @@ def resolve(pert: Perturbation, scene: SceneInfo, task: jax.Array, init_state: j
         for k, a in enumerate(np.asarray(tb.d_qadr)):
             delta = delta.at[a:a + 7].set(jnp.where(placed[k], targets[k] - jnp.asarray(tb.d_parked[k]), 0.0))
     return dataclasses.replace(pert, qpos_delta=delta, layout={**lay, "shifted": moved, "placed": placed})
+
+
+def resolved_identity(pert: Perturbation, scene: SceneInfo) -> Perturbation:
+    """What `resolve` gives level-0 worlds (`pert`: the identity with a leading world axis), without running
+    it: at radius 0 and count 0 nothing moves and nothing is placed. Run op by op, `resolve` compiles each of
+    its few hundred primitives for every new batch shape (~30 s a scene on CPU) just to return zeros."""
+    tb = tables(scene)
+    n = np.shape(pert.qpos_delta)[0]
+    return dataclasses.replace(pert, qpos_delta=jnp.zeros((n, scene.mj_model.nq), jnp.float32),
+                               layout={**pert.layout, "shifted": jnp.zeros((n, len(tb.obj_names)), bool),
+                                       "placed": jnp.zeros((n, len(tb.d_names)), bool)})
 
 
 _DEFAULT = Layout()

@@ -45,4 +45,7 @@ def append_reference(path: Path, summary: dict) -> None:
     keys = ("protocol", "policy", "tasks", "tasks_planned", "success_rate", "by_suite", "by_axis", "env_steps",
             "env_steps_per_s", "compile_s", "rollout_s", "total_wall_s", "stopped_early", "device", "git_commit",
             "date", "command")
-    _append(path, [{k: summary[k] for k in keys}])
+    # the whole run so far (grid_*: every finished chunk, resumed ones too), where the summary has them
+    optional = ("suites", "by_axis_tasks", "grid_rollout_s", "grid_compile_s", "grid_env_steps", "batches_run",
+                "batches_total", "cells_skipped", "max_worlds", "gpu_mem_gb", "bases", "max_tasks")
+    _append(path, [{**{k: summary[k] for k in keys}, **{k: summary[k] for k in optional if k in summary}}])

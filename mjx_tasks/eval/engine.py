@@ -60,6 +60,7 @@ class EngineConfig:
     process_id: int = 0                  # this process of a multi-process run (jax.distributed) ...
     num_processes: int = 1               # ... of this many: each runs its share of the unfinished cells
     union_scenes: bool = False           # suites with a union scene (libero_object) run as one scene
+    contacts_per_world: int | None = None   # EnvConfig.contacts_per_world (None: its default)
 
 
 def cell_key(seed: int, cell: grid_lib.Cell) -> jax.Array:
@@ -138,8 +139,9 @@ def build_scene(cfg: EngineConfig, suite: str, scene_tasks: tuple[int, ...], wor
                 axes: list[str], policy_factory: PolicyFactory) -> SceneRuntime:
     req = pcells.env_requirements(axes, cfg.modes) if axes else {"edits": {}, "render": {}, "image_transform": None}
     union = cfg.union_scenes and suite in scene_union.UNION_SUITES
+    sizes = {} if cfg.contacts_per_world is None else {"contacts_per_world": cfg.contacts_per_world}
     env = LiberoEnv(EnvConfig(suite=suite, tasks=scene_tasks, edits=scene.SceneEdits(**req["edits"]),
-                              union_scene=union), num_worlds=worlds_per_device)
+                              union_scene=union, **sizes), num_worlds=worlds_per_device)
     policy = policy_factory(env)
     render = None
     if policy.needs_images or cfg.record:

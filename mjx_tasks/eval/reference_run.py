@@ -6,8 +6,9 @@ perturbations.reference.protocol turns each into one world of our env. Here the 
 axes together, are cut into chunks of at most `max_worlds`: every chunk of a scene carries the perturbation
 trees of all the scene's axes (the identity where a world belongs to another axis, as the grid engine
 does), so one scene is one compiled program whatever its axes. A chunk's record (one line of cells.jsonl,
-keyed by the chunk's id) holds each task's outcome; the chunks are a pure function of the table and
-`max_worlds`, so the same command resumes where it stopped.
+keyed by the chunk's id) holds each task's outcome; the chunks are a pure function of the table,
+`max_worlds` and the task selection (`bases`, `per_axis`: eval.py's --tasks, --max-tasks, which also name the
+run directory), so the same command resumes where it stopped.
 """
 from __future__ import annotations
 
@@ -52,13 +53,15 @@ class Chunk:
         return sorted({names.OUR_AXIS[t.axis] for t in self.tasks} - {"language"})
 
 
-def chunks(table: ReferenceTable, suites: Sequence[str], axes: Sequence[str] | None, max_worlds: int
+def chunks(table: ReferenceTable, suites: Sequence[str], axes: Sequence[str] | None, max_worlds: int,
+           bases: Sequence[int] | None = None, per_axis: int | None = None
            ) -> tuple[list[Chunk], dict[tuple[str, str], list[str]]]:
-    """The chunks in plan order, and each scene's axes (what its env is built for)."""
+    """The chunks in plan order, and each scene's axes (what its env is built for); `bases`, `per_axis`
+    select tasks as protocol.plan does."""
     if max_worlds < 1:
         raise ValueError(f"--max-worlds must be >= 1, got {max_worlds}")
     per_scene: dict[tuple[str, str], list[protocol.Batch]] = {}
-    for b in protocol.plan(table, suites, axes):
+    for b in protocol.plan(table, suites, axes, bases, per_axis):
         per_scene.setdefault((b.suite, b.scene), []).append(b)
     out, scene_axes = [], {}
     for (suite, scene), batches in per_scene.items():
@@ -103,11 +106,13 @@ def chunk_perturbation(worlds: list[protocol.World], info: Any, axes: Sequence[s
 
 def run(table: ReferenceTable, suites: Sequence[str], axes: Sequence[str] | None, cfg: engine.EngineConfig,
         policy_factory: engine.PolicyFactory, store: grid_lib.ResultStore, record_extra: dict,
-        instructions: str = "reference", runtimes: dict | None = None) -> dict:
+        instructions: str = "reference", runtimes: dict | None = None, *, bases: Sequence[int] | None = None,
+        per_axis: int | None = None) -> dict:
     """Run every unfinished chunk; returns {"tasks": [(Task, success)] of all finished chunks, "records",
-    "stats"}. cfg supplies seed, max_steps, max_worlds, devices, rendering, progress and time budget."""
+    "stats"}. cfg supplies seed, max_steps, max_worlds, devices, rendering, progress and time budget;
+    `bases`, `per_axis` select tasks as protocol.plan does."""
     n_dev, max_worlds = engine.batch_size(cfg)
-    plan, scene_axes = chunks(table, suites, axes, max_worlds)
+    plan, scene_axes = chunks(table, suites, axes, max_worlds, bases, per_axis)
     sizes: dict[tuple[str, str], int] = {}     # worlds of a scene's batches: its largest chunk (one program)
     for c in plan:
         sizes[c.suite, c.scene] = max(sizes.get((c.suite, c.scene), 0), len(c.tasks))

@@ -31,7 +31,8 @@ policy gets, `provenance` what is the reference's and what is ours ({"source": "
              add (`_add_N`): our parked distractors (SceneEdits(distractors=5)) at the reference's table
              points, upright, as many as the task adds: "ours", the reference's new meshes are in its pack.
 Every world starts from init state 0 of its base task (benchmark `get_task_init_states`); layout tasks in
-the reference start from a re-sampled state (init_files/libero_newobj, not in its repository), so ours
+the reference start from a re-sampled state (init_files/libero_newobj, in its repository for all 1,525 of
+them but not read here yet: the state layout of its model, add tasks with its new objects), so ours
 keep init state 0's objects, moved as above. Nothing here is random except what the reference leaves to
 its asset pack or its per-frame noise; those draws are fixed by (suite, task index, seed).
 """
@@ -152,22 +153,31 @@ def _modes(axis: str, tasks: Sequence[Task]) -> dict[str, str]:
     return {}
 
 
-def plan(table: ReferenceTable, suites: Sequence[str] | None = None,
-         axes: Sequence[str] | None = None) -> list[Batch]:
+def plan(table: ReferenceTable, suites: Sequence[str] | None = None, axes: Sequence[str] | None = None,
+         bases: Sequence[int] | None = None, per_axis: int | None = None) -> list[Batch]:
     """The table's tasks as batches, one per (suite, scene, axis), in the order suites, scenes (by their
-    first task), axes (names.AXES). `axes` may use our names ("init" for robot)."""
+    first task), axes (names.AXES). `axes` may use our names ("init" for robot). `bases` keeps only the
+    tasks of those LIBERO tasks (indices in each suite), `per_axis` only the first that many tasks of each
+    (suite, axis) in the table's order (a rehearsal: the Total is then not the benchmark's)."""
     suites = list(table.suites if suites is None else suites)
     missing = [s for s in suites if s not in table.suites]
     if missing:
         raise ValueError(f"the table has no tasks of {missing}; it has {', '.join(table.suites)}")
+    if per_axis is not None and per_axis < 1:
+        raise ValueError(f"tasks per axis must be >= 1, got {per_axis}")
     wanted = list(names.AXES) if axes is None else list(dict.fromkeys(_axis_name(a) for a in axes))
     out = []
     for suite in suites:
         scenes = suite_scenes(suite)
         groups: dict[tuple[str, str], list[Task]] = {}
+        taken: dict[str, int] = {}
         for t in table.select(suite=suite):
-            if t.axis in wanted:
-                groups.setdefault((scenes[t.base], t.axis), []).append(t)
+            if t.axis not in wanted or (bases is not None and t.base not in bases):
+                continue
+            if per_axis is not None and taken.get(t.axis, 0) >= per_axis:
+                continue
+            taken[t.axis] = taken.get(t.axis, 0) + 1
+            groups.setdefault((scenes[t.base], t.axis), []).append(t)
         order = list(dict.fromkeys(scenes.values()))
         for scene, axis in sorted(groups, key=lambda k: (order.index(k[0]), names.AXES.index(k[1]))):
             tasks = tuple(groups[scene, axis])

@@ -89,9 +89,10 @@ class Layout:
     """A layout task's BDDL placement regions. The reference samples every object and fixture in its
     `:init` region (bddl_base_domain.py `_add_placement_initializer`: fixtures take the region's yaw range,
     movable objects their own class's rotation) and runs the task from ONE stored state so sampled
-    (benchmark `get_task_init_states`: init_files/libero_newobj/<suite>/<name>.pruned_init, which its
-    repository does not hold). A shift task moves region centres (offsets); an add task keeps them and adds
-    1..5 objects ((N - 1) // 6 + 1 for N = 1..30 in the reference's files) on point regions."""
+    (benchmark `get_task_init_states`: init_files/libero_newobj/<suite>/<name>.pruned_init, one pickled
+    state per task in its repository, in its model's layout; not read here yet). A shift task moves region
+    centres (offsets); an add task keeps them and adds 1..5 objects ((N - 1) // 6 + 1 for N = 1..30 in the
+    reference's files) on point regions."""
     kind: str              # "add" or "shift"
     variant: int           # add: N of `_add_N`; shift: K of `_levelK_sampleJ`
     sample: int = 0        # shift: J

@@ -32,3 +32,8 @@ def test_reference_protocol_record(tmp_path):
     bench_records.append_reference(tmp_path / "g.jsonl", summary)
     (rec,) = [json.loads(line) for line in (tmp_path / "g.jsonl").read_text().splitlines()]
     assert rec["tasks"] == 6 and rec["by_axis"] == {"camera": 1.0} and "run_dir" not in rec
+    assert "grid_rollout_s" not in rec                                   # optional keys only where given
+    bench_records.append_reference(tmp_path / "g.jsonl", {**summary, "grid_rollout_s": 9.0, "by_axis_tasks":
+                                                          {"camera": 6}, "max_tasks": 1})
+    rec = json.loads((tmp_path / "g.jsonl").read_text().splitlines()[-1])
+    assert (rec["grid_rollout_s"], rec["by_axis_tasks"], rec["max_tasks"]) == (9.0, {"camera": 6}, 1)

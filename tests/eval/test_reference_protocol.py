@@ -94,3 +94,23 @@ def test_every_task_runs_once_from_init_state_zero_and_the_run_resumes(table_pat
     assert "| total |" in (tmp_path / "ref" / "tables.md").read_text()
     again = eval_cli.main(argv, runtimes=runtimes)                       # everything finished: nothing runs
     assert again["env_steps"] == 0 and again["tasks"] == 6 and again["success_rate"] == first["success_rate"]
+
+
+def test_tasks_and_max_tasks_select_a_rehearsal(table_path, tmp_path):
+    table = load_table(table_path)
+    plan, _ = reference_run.chunks(table, ["libero_spatial"], None, 8, per_axis=1)
+    got = [t for c in plan for t in c.tasks]
+    assert [t.axis for t in got] == ["camera", "robot", "language", "noise"]   # the first of each, plan order
+    assert [t.index for t in got] == [0, 3, 5, 4]
+    plan, _ = reference_run.chunks(table, ["libero_spatial"], ["camera"], 8, bases=[0], per_axis=2)
+    assert [t.index for c in plan for t in c.tasks] == [0, 1]
+    assert reference_run.chunks(table, ["libero_spatial"], None, 8, bases=[1])[0] == []
+    base = ["--protocol", "libero-plus", "--table", str(table_path), "--suites", "libero_spatial",
+            "--runs-dir", str(tmp_path)]
+    for extra, msg in ((["--tasks", "1"], "no reference task of libero_spatial matches"),
+                       (["--tasks", "12"], "out of range"), (["--max-tasks", "0"], "--max-tasks must be >= 1")):
+        with pytest.raises(SystemExit) as e:
+            eval_cli.main(base + extra)
+        assert msg in str(e.value) and "\n" not in str(e.value).strip()
+    with pytest.raises(SystemExit, match="--max-tasks belongs to --protocol libero-plus"):
+        eval_cli.main(["--max-tasks", "2", "--runs-dir", str(tmp_path)])

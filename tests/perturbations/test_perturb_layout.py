@@ -120,6 +120,25 @@ def test_level_zero_is_the_identity_and_keys_are_deterministic(scene, states, re
     assert set(layout.identity(scene).parts()) == set(layout.sample(jax.random.PRNGKey(0), 3, scene).parts())
 
 
+def test_level_zero_cells_skip_resolve_and_match_it(scene, states):
+    """cells.cell at level 0 returns `resolved_identity` (no op-by-op resolve): the same tree, shapes,
+    dtypes and values as resolving the identity."""
+    from perturbations import cells
+
+    tasks, eps = np.arange(len(TASKS)), np.array([0, 9, 4, 30])
+    got = cells.cell("layout", jax.random.PRNGKey(1), 0, scene, tasks, eps)
+    flat = jnp.asarray(states[tasks, eps], jnp.float32)
+    want = jax.jit(jax.vmap(lambda p, t, s: layout.resolve(p, scene, t, s)))(
+        base.batch(layout, jax.random.PRNGKey(1), 0, scene, jnp.asarray(TASKS), jnp.asarray(eps)),
+        jnp.asarray(tasks, jnp.int32), flat)
+    assert jax.tree.structure(got) == jax.tree.structure(want)
+    for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+        assert (g.shape, g.dtype) == (w.shape, w.dtype)
+        np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
+    with pytest.raises(ValueError, match="init_states must be"):     # still checked at level 0
+        cells.cell("layout", jax.random.PRNGKey(1), 0, scene, tasks, eps, init_states=flat[:, :5])
+
+
 def test_reference_radii_and_one_kind_per_world_by_default(scene):
     """Shift radii are the reference's per suite (K, 3K, 2K, K cm at level K); the default mode makes every
     world one kind of layout task, shifted or given distractors, never both, about half each."""
