@@ -96,12 +96,7 @@ def run_episodes(benv: BatchedEnv, policy: PolicySpec, jobs: list[tuple[int, int
                 if bar:
                     bar.update(chunks - c - 1)
                 break
-        overflow = np.asarray(state.metrics["overflow"])
-        if overflow.any():
-            raise RuntimeError(overflow_message(overflow, benv.env.config))
-        if np.asarray(state.error).any():
-            bad = np.flatnonzero(np.asarray(state.error))
-            raise ValueError(f"policy {policy.name!r} sent non-finite actions to world(s) {bad.tolist()}")
+        check_batch({"overflow": state.metrics["overflow"], "error": state.error}, policy.name, benv.env.config)
         success, t = np.asarray(state.success), np.asarray(state.t)
         for w, (task, init) in enumerate(batch):
             records.append({"task": int(benv.env.task_ids[task]), "init_index": int(init),
