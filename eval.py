@@ -27,28 +27,11 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import os
-import re
 import sys
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).parent
-BASIC_POLICIES = ("expert", "zero", "random")
-
-
-def _on_gpu() -> bool:
-    import jax
-
-    return any(d.platform == "gpu" for d in jax.devices())
-
-
-
-
-def _device_name() -> str:
-    import jax
-
-    return jax.devices()[0].device_kind
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
@@ -123,17 +106,6 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
 
     multihost.add_flags(p)   # --coordinator, --num-processes, --process-id: the cells split over processes
     return p.parse_args(argv)
-
-
-CPU_CONTACTS_PER_WORLD = 512   # the CPU backend's settle in the distractor scenes peaks at 256-320 (1 world)
-
-
-def contacts_per_world(a: argparse.Namespace, gpu: bool) -> int | None:
-    """--contacts-per-world, else None (EnvConfig's 256) on GPU and CPU_CONTACTS_PER_WORLD on CPU. The buffer's
-    size changes no result, only whether contacts are lost (which raises), so it is not in result_config."""
-    if a.contacts_per_world is not None and a.contacts_per_world < 1:
-        raise ValueError(f"--contacts-per-world must be >= 1, got {a.contacts_per_world}")
-    return a.contacts_per_world or (None if gpu else CPU_CONTACTS_PER_WORLD)
 
 
 def resolve_grid(a: argparse.Namespace, gpu: bool) -> dict:
@@ -212,57 +184,11 @@ def resolve_grid(a: argparse.Namespace, gpu: bool) -> dict:
             "tasks": tasks, "max_steps": max_steps, "max_worlds": max_worlds, "modes": modes, "smoke": smoke}
 
 
-def policy_factory(name: str, obs_format: str | None, replan: int | None, seed: int):
-    """(factory LiberoEnv -> PolicySpec, the obs format used or None, label). Models are loaded once."""
-    from mjx_tasks.sim.policy import random_policy, zero_policy
-    from mjx_tasks.sim import obs_format as fmt_lib
-
-    if name in BASIC_POLICIES:
-        if obs_format is not None:
-            raise ValueError(f"--obs-format applies to image policies, not {name!r}")
-        chunk = 1 if name == "expert" else {"zero": zero_policy, "random": random_policy}[name]().chunk
-        if replan is not None and not 1 <= replan <= chunk:
-            raise ValueError(f"--replan {replan}: the {name} policy's chunk is {chunk} action(s)")
-
-        def basic(env):
-            if name == "expert":
-                from mjx_tasks.expert import expert
-
-                spec = expert.expert_policy(env)
-            else:
-                spec = {"zero": zero_policy, "random": random_policy}[name]()
-            return spec if replan is None else _with_replan(spec, replan)
-        return basic, None
-    kind, sep, rest = name.partition(":")
-    if not sep or not rest:
-        raise ValueError(f"unknown --policy {name!r}; use one of {', '.join(BASIC_POLICIES)}, ckpt:PATH, "
-                         "SUBSTRATE:SCALE (e.g. effvla:sim) or package.module:callable")
-    from effvla_jax.policy import SUBSTRATES
-
-    if kind == "ckpt" or kind in SUBSTRATES:
-        from mjx_tasks.eval import effvla_policy
-
-        if kind == "ckpt":
-            from effvla_jax import checkpoint
-
-            params, cfg, _ = checkpoint.load(checkpoint.resolve(rest))
-        else:
-            params, cfg = effvla_policy.random_init(kind, rest, seed)
-        fmt = fmt_lib.parse(obs_format or "effvla", size=None if obs_format else cfg.vision.image_size)
-        spec = effvla_policy.sim_policy(params, cfg, fmt, name=name, replan=replan)
-        return (lambda env: spec), fmt
-    from mjx_tasks.eval import external_policy
-
-    fmt = fmt_lib.parse(obs_format or "libero")
-    obj = external_policy.load(name)
-    spec = external_policy.external_policy(obj, fmt, name=name, replan=replan)
-    return (lambda env: spec), fmt
-
-
 def default_run_name(g: dict, policy: str, seed: int) -> str:
     """runs/<name> of a grid: its kind, suites and (perturbed) axes and levels, the policy and seed, so
     that two different grids never meet in one directory and the same command finds its own again."""
     from mjx_tasks.eval import grid
+    from mjx_tasks.eval.cli_support import label
 
     kind = "smoke" if g["smoke"] else ("libero" if g["axes"] == [grid.NONE_AXIS] else "plus")
     suites = "_".join(s.removeprefix("libero_") for s in g["suites"])
@@ -274,26 +200,7 @@ def default_run_name(g: dict, policy: str, seed: int) -> str:
             parts.append("L" + "".join(map(str, g["levels"])))
     if g["tasks"] is not None:
         parts.append("t" + "_".join(map(str, g["tasks"])))
-    return _label("-".join(parts + [policy, f"s{seed}"]))
-
-
-def run_line(stats: dict, n_cells: int) -> str:
-    """What this invocation did, for the summary line."""
-    if stats.get("env_steps", 0) == 0 and stats.get("cells_skipped", 0) >= n_cells:
-        return f"all {n_cells} cell(s) were already done by an earlier run of this command; nothing ran"
-    rate = stats["env_steps"] / stats["rollout_s"] if stats.get("rollout_s") else 0.0
-    return (f"{stats['env_steps']} env steps in {stats['rollout_s']:.1f} s of rollouts ({rate:.3g}/s) "
-            f"+ {stats['compile_s']:.1f} s compile")
-
-
-def _with_replan(spec, replan: int):
-    import dataclasses
-
-    return dataclasses.replace(spec, replan=replan)
-
-
-def _label(text: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_.-]+", "_", text).strip("_")
+    return label("-".join(parts + [policy, f"s{seed}"]))
 
 
 def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
@@ -324,13 +231,18 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
         if a.union_scenes:
             raise SystemExit("eval.py: --union-scenes is for --protocol bands (the reference protocol runs each "
                              "task's own scene)")
-        return reference_protocol(a, argv, runtimes)
+        from mjx_tasks.eval import reference_cli
+
+        return reference_cli.reference_protocol(a, argv, runtimes)
     t_start = time.perf_counter()
-    gpu = _on_gpu()
+    # Here, not at the top: `import eval` and `eval.py latency` stay free of the simulator.
+    from mjx_tasks.eval import cli_support as cs
+
+    gpu = cs.on_gpu()
     try:
         g = resolve_grid(a, gpu)
-        contacts = contacts_per_world(a, gpu)
-        factory, fmt = policy_factory(a.policy, a.obs_format, a.replan, a.seed)
+        contacts = cs.contacts_per_world(a, gpu)
+        factory, fmt = cs.policy_factory(a.policy, a.obs_format, a.replan, a.seed)
     except (ValueError, KeyError, FileNotFoundError) as e:
         raise SystemExit(f"eval.py: {e}") from None
     if g["smoke"]:
@@ -359,7 +271,7 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
     except ValueError as e:
         raise SystemExit(f"eval.py: {e}") from None
     config = {"result_config": result_config, "command": "python eval.py " + " ".join(argv),
-              "git_commit": git_commit(), "device": _device_name(), "date": datetime.date.today().isoformat(),
+              "git_commit": git_commit(), "device": cs.device_name(), "date": datetime.date.today().isoformat(),
               "processes": n_proc}
     store.open(config)
     rr = None
@@ -387,7 +299,7 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
         rr.flush()
     records, stats = gather_processes(store, g["cells"], out)
     if proc != 0:   # process 0 writes the tables and the summary of the whole grid
-        print(f"[eval] process {proc} of {n_proc}: {run_line(out['stats'], len(out['records']))}; "
+        print(f"[eval] process {proc} of {n_proc}: {cs.run_line(out['stats'], len(out['records']))}; "
               f"cells in {store.cells_path}", file=sys.stderr)
         return {"run_dir": str(store.root), "process": proc, "processes": n_proc, **out["stats"]}
     paths = tables.write(records, store.root, grid.PLUS_AXES)
@@ -402,113 +314,22 @@ def main(argv: list[str] | None = None, runtimes: dict | None = None) -> dict:
                "successes": pooled.successes, "success_rate": pooled.rate, "se": pooled.se,
                "cells": len(records), **{k: v for k, v in stats.items()},
                "env_steps_per_s": stats["env_steps"] / stats["rollout_s"] if stats["rollout_s"] else None,
-               "total_wall_s": wall, "gpu_mem_gb": _gpu_mem_gb(),
+               "total_wall_s": wall, "gpu_mem_gb": cs.gpu_mem_gb(),
                # over every finished cell, this invocation's and earlier (resumed) ones: rollout time, episode steps
                "grid_rollout_s": sum(r["wall_s"] for r in records), "grid_env_steps": sum(r["env_steps"] for r in records),
                "grid_compile_s": sum(r["compile_s"] for r in records), "grid_cells": len(g["cells"]),
                "tables": {k: str(v) for k, v in paths.items()},
                **{k: config[k] for k in ("command", "git_commit", "device", "date")}}
-    _write_json(store.root / "summary.json", summary)
+    cs.write_json(store.root / "summary.json", summary)
     if a.out:
-        _write_json(Path(a.out), summary)
+        cs.write_json(Path(a.out), summary)
     over = f" over {n_proc} processes" if n_proc > 1 else ""
     print(f"{pooled.successes}/{pooled.episodes} = {100 * pooled.rate:.1f} ± {100 * pooled.se:.1f} %  "
-          f"({run_line(stats, len(records))}{over}); results in {store.root}")
+          f"({cs.run_line(stats, len(records))}{over}); results in {store.root}")
     if a.record:
         bench_records.append_records(Path(a.record), records, summary, g["max_steps"])
     if a.bench_record:
         bench_records.append_bench(Path(a.bench_record), summary, g)
-    return summary
-
-
-def reference_protocol(a: argparse.Namespace, argv: list[str], runtimes: dict | None) -> dict:
-    """`--protocol libero-plus`: every task of the imported reference table once (mjx_tasks/eval/reference_run)."""
-    from mjx_tasks.assets.paths import git_commit
-    from mjx_tasks.assets.suites import EVAL_SUITES, get_suite, parse_tasks
-    from mjx_tasks.eval import bench_records, engine, grid, reference_run
-    from perturbations.reference import load_table, scoring
-
-    import jax
-
-    t_start = time.perf_counter()
-    gpu = _on_gpu()
-    try:
-        if jax.process_count() > 1:
-            raise ValueError("--protocol libero-plus runs in one process (its chunks are not split across "
-                             "processes yet); drop --num-processes")
-        if a.episodes is not None or a.episodes_per_cell is not None or a.levels != "1-5":
-            raise ValueError("--protocol libero-plus runs each reference task once: --episodes, --episodes-per-cell "
-                             "and --levels belong to --protocol bands")
-        if a.max_tasks is not None and a.max_tasks < 1:
-            raise ValueError(f"--max-tasks must be >= 1, got {a.max_tasks}")
-        table = load_table(a.table)
-        suites = grid.parse_suites(a.suites or a.suite or ",".join(EVAL_SUITES))
-        axes = [x.strip() for x in a.axes.split(",") if x.strip()] if a.axes and a.axes != "all" else None
-        # --tasks: base tasks, the same indices in every suite (checked against each)
-        bases = sorted({t for s in suites for t in parse_tasks(a.tasks, get_suite(s))}) if a.tasks else None
-        factory, fmt = policy_factory(a.policy, a.obs_format, a.replan, a.seed)
-        max_worlds = a.max_worlds or a.worlds or (4096 if gpu else 2)
-        if max_worlds < 1:
-            raise ValueError(f"--max-worlds must be >= 1, got {max_worlds}")
-        contacts = contacts_per_world(a, gpu)
-        plan, _ = reference_run.chunks(table, suites, axes, max_worlds, bases, a.max_tasks)
-        if not plan:
-            raise ValueError(f"no reference task of {', '.join(suites)} matches --axes/--tasks")
-    except (ValueError, KeyError, FileNotFoundError) as e:
-        raise SystemExit(f"eval.py: {e}") from None
-    render = a.render_size or (fmt.size if fmt else 128)
-    subset = (f"-t{a.tasks}" if bases else "") + (f"-n{a.max_tasks}" if a.max_tasks else "")
-    name = a.name or _label(f"ref-{'_'.join(s.removeprefix('libero_') for s in suites)}"
-                            f"{'-' + '_'.join(axes) if axes else ''}{subset}-{a.instructions}-{a.policy}-s{a.seed}")
-    store = grid.ResultStore(Path(a.runs_dir) / name)
-    result_config = {"protocol": "libero-plus", "table": str(table.path), "table_source": table.source,
-                     "suites": suites, "axes": axes, "policy": a.policy, "seed": a.seed, "max_steps": a.max_steps,
-                     "instructions": a.instructions, "replan": a.replan, "render_size": render,
-                     "obs_format": fmt.name if fmt else None, "max_worlds": max_worlds, "devices": a.devices}
-    if bases or a.max_tasks:   # only when set: a full run's config (and run directory) stays as it was
-        result_config.update(bases=bases, max_tasks=a.max_tasks)
-    config = {"result_config": result_config, "command": "python eval.py " + " ".join(argv),
-              "git_commit": git_commit(), "device": _device_name(), "date": datetime.date.today().isoformat()}
-    store.open(config)
-    cfg = engine.EngineConfig(cells=[], seed=a.seed, max_steps=a.max_steps, max_worlds=max_worlds, devices=a.devices,
-                              render_size=render, show_progress=not a.quiet, time_budget=a.time_budget,
-                              contacts_per_world=contacts)
-    extra = {"policy": a.policy, "seed": a.seed, "config_hash": grid.config_hash(result_config),
-             **{k: config[k] for k in ("device", "git_commit", "date")}}
-    try:
-        out = reference_run.run(table, suites, axes, cfg, factory, store, extra, a.instructions, runtimes,
-                                bases=bases, per_axis=a.max_tasks)
-    except KeyboardInterrupt:
-        raise SystemExit(f"\neval.py: interrupted; {len(store.finished())} batch(es) saved in {store.root}; run the "
-                         "same command to resume") from None
-    stats = out["stats"]
-    if not out["tasks"]:
-        raise SystemExit(f"eval.py: no reference task finished ({run_line(stats, 0)})")
-    scores = scoring.weighted_total(out["tasks"])
-    text = reference_run.markdown(scores, reference_run.sources_by_axis(out["records"]))
-    (store.root / "tables.md").write_text(text + "\n")
-    print(text)
-    total = scores.total
-    summary = {"run_dir": str(store.root), "protocol": "libero-plus", "policy": a.policy, "seed": a.seed,
-               "tasks": total.tasks, "tasks_planned": sum(len(c.tasks) for c in plan), "successes": total.successes,
-               "success_rate": total.rate, "by_suite": {k: v.rate for k, v in scores.by_suite.items()},
-               "by_axis": {k: v.rate for k, v in scores.by_axis.items()},
-               "by_axis_tasks": {k: v.tasks for k, v in scores.by_axis.items()}, **stats,
-               "env_steps_per_s": stats["env_steps"] / stats["rollout_s"] if stats["rollout_s"] else None,
-               "total_wall_s": time.perf_counter() - t_start, "gpu_mem_gb": _gpu_mem_gb(), "suites": suites,
-               "max_worlds": max_worlds, **({"bases": bases, "max_tasks": a.max_tasks} if subset else {}),
-               # over every finished chunk, this invocation's and earlier (resumed) ones
-               "grid_rollout_s": sum(r["wall_s"] for r in out["records"]),
-               "grid_compile_s": sum(r["compile_s"] for r in out["records"]),
-               "grid_env_steps": sum(r["env_steps"] for r in out["records"]),
-               **{k: config[k] for k in ("command", "git_commit", "device", "date")}}
-    _write_json(store.root / "summary.json", summary)
-    if a.out:
-        _write_json(Path(a.out), summary)
-    print(f"{total.successes}/{total.tasks} reference tasks = {100 * total.rate:.1f} %  "
-          f"({run_line(stats, len(out['records']))}); results in {store.root}")
-    if a.bench_record:
-        bench_records.append_reference(Path(a.bench_record), summary)
     return summary
 
 
@@ -567,22 +388,6 @@ def per_task_table(records: list[dict]) -> str:
         for t, (n, s) in sorted(r["per_task"].items(), key=lambda x: int(x[0])):
             lines.append(f"{r['suite']:<16} {t:>4}  {s:>3}/{n:<3} {100 * s / max(1, n):5.1f}%")
     return "\n".join(lines)
-
-
-def _write_json(path: Path, obj: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
-
-
-def _gpu_mem_gb() -> float | None:
-    """Peak bytes the XLA allocator held on any local device (None where the backend does not say)."""
-    import jax
-
-    peaks = [(d.memory_stats() or {}).get("peak_bytes_in_use") for d in jax.local_devices()]
-    peaks = [p for p in peaks if p is not None]
-    return max(peaks) / 1e9 if peaks else None
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import eval as eval_cli  # noqa: E402
 import train  # noqa: E402
+from mjx_tasks.eval import cli_support  # noqa: E402
 
 
 def _one_line(fn, argv, match):
@@ -69,7 +70,7 @@ def test_ckpt_policy_accepts_a_run_directory(tmp_path, capsys):
     checkpoint.save(run / "final", params, cfg, {"step": 9})
     assert checkpoint.resolve(str(run)) == run / "final"
     assert checkpoint.resolve(str(run / "final")) == run / "final"
-    factory, fmt = eval_cli.policy_factory(f"ckpt:{run}", None, None, 0)
+    factory, fmt = cli_support.policy_factory(f"ckpt:{run}", None, None, 0)
     assert factory(None).chunk == cfg.chunk and fmt.size == cfg.vision.image_size
     (tmp_path / "empty").mkdir()
     _one_line(eval_cli.main, ["--policy", f"ckpt:{tmp_path / 'empty'}", "--grid", "libero", "--suites",
@@ -129,9 +130,9 @@ def test_warp_module_messages_only_when_verbose(monkeypatch):
 
 
 def test_summary_line_says_what_happened():
-    assert eval_cli.run_line({"env_steps": 0, "cells_skipped": 4, "rollout_s": 0.0, "compile_s": 0.0}, 4) == \
+    assert cli_support.run_line({"env_steps": 0, "cells_skipped": 4, "rollout_s": 0.0, "compile_s": 0.0}, 4) == \
         "all 4 cell(s) were already done by an earlier run of this command; nothing ran"
-    line = eval_cli.run_line({"env_steps": 32, "cells_skipped": 0, "rollout_s": 16.0, "compile_s": 3.25}, 2)
+    line = cli_support.run_line({"env_steps": 32, "cells_skipped": 0, "rollout_s": 16.0, "compile_s": 3.25}, 2)
     assert line == "32 env steps in 16.0 s of rollouts (2/s) + 3.2 s compile"
 
 

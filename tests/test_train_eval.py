@@ -13,9 +13,9 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import eval as eval_cli  # noqa: E402
 import train  # noqa: E402
 from effvla_jax import checkpoint, train_data  # noqa: E402
+from mjx_tasks.eval import cli_support  # noqa: E402
 from demo_helpers import write_constructed_demos as _write  # noqa: E402
 
 
@@ -26,7 +26,7 @@ def test_checkpoint_runs_through_eval_policy_factory(tmp_path):
     final = Path(res["final"])
     assert checkpoint.is_checkpoint(final)
     params, cfg, meta = checkpoint.load(final)
-    factory, fmt = eval_cli.policy_factory(f"ckpt:{final}", None, None, 0)
+    factory, fmt = cli_support.policy_factory(f"ckpt:{final}", None, None, 0)
     spec = factory(None)
     assert spec.chunk == cfg.chunk and fmt.size == cfg.vision.image_size
     N, S = 2, fmt.size

@@ -7,9 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import eval as eval_cli
 from effvla_jax import checkpoint
-from mjx_tasks.eval import effvla_policy, external_policy
+from mjx_tasks.eval import cli_support, effvla_policy, external_policy
 from mjx_tasks.sim import obs_format
 
 
@@ -27,7 +26,7 @@ def test_checkpoint_and_random_init_policies(tmp_path):
     params, cfg = effvla_policy.random_init("effvla", "tiny", seed=1)
     ckpt = tmp_path / "ckpt"
     checkpoint.save(ckpt, params, cfg, {"note": "test"})
-    factory, fmt = eval_cli.policy_factory(f"ckpt:{ckpt}", None, None, 0)
+    factory, fmt = cli_support.policy_factory(f"ckpt:{ckpt}", None, None, 0)
     spec = factory(None)
     assert fmt.size == cfg.vision.image_size and spec.needs_images and spec.chunk == cfg.chunk
     texts = ["pick up the black bowl and place it on the plate", "open the top drawer"]
