@@ -592,6 +592,43 @@ def flops_per_step(cfg, opt_cfg, mask, aug, a, params, opt_state, batch) -> floa
 
 # ----------------------------------------------------------------------------- bench
 
+def synthetic_config(substrate: str, scale: str, compute_dtype: str, scan_layers: bool = False,
+                     attn_impl: str | None = None, full_vocab: bool = False) -> policy.PolicyConfig:
+    """The config `bench` and bench/train_trace.py train: fp32 masters, FAST with a synthetic tokenizer."""
+    cfg = scales.make_config(substrate, scale, compute_dtype=compute_dtype, param_dtype="float32",
+                             scan_layers=True if scan_layers else None, attn_impl=attn_impl,
+                             **({"token_map": None} if full_vocab else {}))
+    if cfg.substrate == "fast":
+        from effvla_jax.heads import fast as fh
+        cfg = policy.with_fast_tokenizer(cfg, fh.synthetic_tokenizer(cfg.fast))
+    return cfg
+
+
+SYNTHETIC_TOTAL_STEPS = 1000   # the LR schedule's length for synthetic steps (bench, bench/train_trace.py)
+
+
+def synthetic_step(cfg: policy.PolicyConfig, batch_size: int, accum: int, fsdp: bool, mask: Any
+                   ) -> tuple[Any, Any, Any, dict, float | None]:
+    """(train step fn, params, optimiser state, device batch, FLOPs per step) on a synthetic batch of random
+    init params and fake observations: what `bench` times and bench/train_trace.py profiles."""
+    params = policy.create(jax.random.PRNGKey(0), cfg)
+    opt_state = optim.init(params, mask)
+    batch = {k: np.asarray(v) for k, v in policy.fake_obs(cfg, batch_size).items()}
+    batch["actions"] = np.random.default_rng(0).uniform(-1, 1, (batch_size, cfg.chunk, cfg.action_dim)
+                                                        ).astype(np.float32)
+    if cfg.substrate == "fast":
+        from effvla_jax.train_data import fast_ids_host
+        batch["fast_tokens"], batch["fast_mask"] = fast_ids_host(cfg, batch["actions"])
+    mesh = TS.make_mesh()
+    shard = TS.shardings(mesh, params, opt_state, batch, fsdp=fsdp)
+    params, opt_state = jax.device_put(params, shard[0]), jax.device_put(opt_state, shard[1])
+    oc = optim.AdamWConfig(lr=1e-5, warmup_steps=0, total_steps=SYNTHETIC_TOTAL_STEPS)
+    fn = TS.make_train_step(cfg, oc, mask, accum, TS.AugmentConfig(), 0, shard)
+    ns = argparse.Namespace(batch=batch_size, accum=accum, seed=0)
+    flops = flops_per_step(cfg, oc, mask, TS.AugmentConfig(), ns, params, opt_state, batch)
+    return fn, params, opt_state, jax.device_put(batch, shard[2]), flops
+
+
 def bench(argv: list[str]) -> list[dict]:
     """Throughput on synthetic batches (no demos needed): one record per batch size."""
     p = argparse.ArgumentParser(prog="train.py bench")
@@ -611,12 +648,7 @@ def bench(argv: list[str]) -> list[dict]:
                    help="the full Qwen2.5 vocabulary instead of the scale's reduced one (sim: effvla_jax/vocab.py)")
     a = p.parse_args(argv)
     dt_name = a.compute_dtype or ("bfloat16" if on_gpu() else "float32")
-    cfg = scales.make_config(a.substrate, a.scale, compute_dtype=dt_name, param_dtype="float32",
-                             scan_layers=True if a.scan_layers else None, attn_impl=a.attn_impl,
-                             **({"token_map": None} if a.full_vocab else {}))
-    if cfg.substrate == "fast":
-        from effvla_jax.heads import fast as fh
-        cfg = policy.with_fast_tokenizer(cfg, fh.synthetic_tokenizer(cfg.fast))
+    cfg = synthetic_config(a.substrate, a.scale, dt_name, a.scan_layers, a.attn_impl, a.full_vocab)
     mask = TS.stage_mask(a.stage)
     peak = peak_flops(a.peak_tflops)
     recs = []
@@ -628,29 +660,16 @@ def bench(argv: list[str]) -> list[dict]:
                                "vocab_size": cfg.language.vocab_size, "date": time.strftime("%Y-%m-%d"),
                                "git_commit": paths.git_commit(), "command": "python train.py bench " + " ".join(argv)}
         try:
-            params = policy.create(jax.random.PRNGKey(0), cfg)
-            opt_state = optim.init(params, mask)
-            batch = {k: np.asarray(v) for k, v in policy.fake_obs(cfg, B).items()}
-            batch["actions"] = np.random.default_rng(0).uniform(-1, 1, (B, cfg.chunk, cfg.action_dim)).astype(np.float32)
-            if cfg.substrate == "fast":
-                from effvla_jax.train_data import fast_ids_host
-                batch["fast_tokens"], batch["fast_mask"] = fast_ids_host(cfg, batch["actions"])
-            mesh = TS.make_mesh()
-            shard = TS.shardings(mesh, params, opt_state, batch, fsdp=a.fsdp)
-            params, opt_state = jax.device_put(params, shard[0]), jax.device_put(opt_state, shard[1])
-            oc = optim.AdamWConfig(lr=1e-5, warmup_steps=0, total_steps=1000)
-            fn = TS.make_train_step(cfg, oc, mask, a.accum, TS.AugmentConfig(), 0, shard)
-            ns = argparse.Namespace(batch=B, accum=a.accum, seed=0)
-            flops = flops_per_step(cfg, oc, mask, TS.AugmentConfig(), ns, params, opt_state, batch)
-            dev_b = jax.device_put(batch, shard[2])
+            fn, params, opt_state, dev_b, flops = synthetic_step(cfg, B, a.accum, a.fsdp, mask)
+            oc_total = jnp.int32(SYNTHETIC_TOTAL_STEPS)
             t0 = time.perf_counter()
             for s in range(2):
-                params, opt_state, m = fn(params, opt_state, dev_b, jnp.int32(s), jnp.int32(oc.total_steps))
+                params, opt_state, m = fn(params, opt_state, dev_b, jnp.int32(s), oc_total)
             jax.block_until_ready(m)
             rec["compile_s"] = time.perf_counter() - t0
             t0 = time.perf_counter()
             for s in range(a.steps):
-                params, opt_state, m = fn(params, opt_state, dev_b, jnp.int32(s + 2), jnp.int32(oc.total_steps))
+                params, opt_state, m = fn(params, opt_state, dev_b, jnp.int32(s + 2), oc_total)
             jax.block_until_ready(m)
             dt = (time.perf_counter() - t0) / a.steps
             rec.update(fits=True, step_ms=dt * 1e3, samples_per_s=B / dt, flops_per_step=flops,

@@ -81,6 +81,9 @@ TABLES: dict[str, Table] = {
     "latency_trace.jsonl": Table(
         "Latency trace", "`bench/latency_trace.py`",
         ("substrate", "scale", "layout", "wall_ms_mean", "device_busy_ms_per_call", "host_to_first_kernel_ms")),
+    "train_trace.jsonl": Table(
+        "Training step trace", "`bench/train_trace.py`",
+        ("substrate", "scale", "batch", "wall_ms_mean", "device_busy_ms_per_step", "kernels_per_step")),
     "expert_cpu.jsonl": Table(
         "Scripted expert on CPU MuJoCo", "`python -m mjx_tasks.expert.cpu --record ...`",
         ("suite", "task", "first_init", "episodes", "success_rate")),
@@ -316,7 +319,7 @@ def render_substrates(rows: Rows | None, latency_rows: Rows, name: str = "policy
     has_plus = any(s.startswith("plus:") for s in suites)
     best = best_latency(latency_rows)
     header = ["substrate", "scale", "data", *(f"{s} %" for s in suites), *(["LIBERO-Plus pooled %"] if has_plus else []),
-              "latency ms", "train min", "paper LIBERO-Plus % (l/l/l)", "records"]
+              "latency ms", "train min", "train steps", "paper LIBERO-Plus % (l/l/l)", "records"]
     table = []
     for key in sorted(groups, key=row_order):
         recs = [r for _, r in groups[key]]
@@ -328,9 +331,11 @@ def render_substrates(rows: Rows | None, latency_rows: Rows, name: str = "policy
         lat_text = "-" if lat is None else latency_cell(latency_name, lat[1], with_layout=False) + (
             "" if lat[0] in devices else f" on {lat[0]}")
         minutes = sorted({format_value(r.get("train_minutes")) for r in recs})
+        # the budget the comparison matches is the step count (docs/training.md), so it is shown beside the time
+        steps = sorted({format_value(r.get("train_steps")) for r in recs})
         anchor = paper.plus_at_anchor(key[0])
         links = ", ".join(link(name, a, b) for a, b in line_runs([n for n, _ in groups[key]]))
-        table.append([*key, *cells, lat_text, ", ".join(minutes),
+        table.append([*key, *cells, lat_text, ", ".join(minutes), ", ".join(steps),
                       "-" if anchor is None else f"{anchor:.1f}", links])
     lines = [title, "",
              f"Ours from [`{name}`](results/{name}) at the row's scale (`sim`: effvla_jax/scales.py); the paper's "

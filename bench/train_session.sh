@@ -8,6 +8,7 @@
 #   bash bench/train_session.sh eval:effvla:libero_spatial # 500 episodes of RUN/final, policy_success.jsonl
 #   bash bench/train_session.sh plus:effvla:libero_spatial # the LIBERO-Plus grid of RUN/final (needs the --axes all pack)
 #   bash bench/train_session.sh bench:sim      (also bench:sim:vocab, :others, bench:lll, bench:lll:big, bench:lll:A)
+#   bash bench/train_session.sh trace:sim      # the device time of a sim training step, EffVLA vs OFT
 # On-the-fly data (no demos:* parts, nothing on disk): DATA=expert:libero_spatial,expert:libero_object makes
 # train.py generate the expert demos in its own process (then the train part's time includes them).
 # Knobs (environment): DATA (default: the demo directories under $WORK/demos), SCALE (sim), BATCH (64),
@@ -45,6 +46,12 @@ for part in "$@"; do
     bench:sim:others)
       for s in fast oft oft_tf_r4 effvla_r4 pi0 pi0_vlminit; do
         python train.py bench --substrate $s --scale sim --batches 64 --steps 5 --record "$RESULTS/train.jsonl"
+      done ;;
+    # Where a sim training step's time goes (bench/train_trace.py: device time per kernel kind and HLO op),
+    # EffVLA against OFT, whose steps have the same FLOPs but not the same time (~2 min, JAX only).
+    trace:sim)
+      for s in effvla oft; do
+        python bench/train_trace.py --substrate $s --scale sim --batch 64 --out "$RESULTS/train_trace.jsonl" || exit 1
       done ;;
     # EffVLA l/l/l full fine-tuning (stage B) on one card: which batch fits (OOM is recorded as fits=false);
     # stage A (V, L frozen) for contrast. One l/l/l compile is ~1-2 min: at most 3 sizes per call.

@@ -131,7 +131,7 @@ def test_substrate_table_computes_se_pools_plus_and_joins_latency(tmp_path: Path
         ok("effvla", "libero_object", 0.8, 250),                             # 3
         ok("effvla", "plus:libero_spatial", 0.4, 300),                       # 4: a LIBERO-Plus grid
         ok("effvla", "libero_object", 0.2, 100, axis="camera", level=1),     # 5: a cell of plus:libero_object
-        ok("oft", "libero_spatial", 0.9, 100, device="GPU-C"),               # 6
+        ok("oft", "libero_spatial", 0.9, 100, device="GPU-C", train_steps=2000),   # 6
         ok("pi0", "libero_spatial", None, 100),                              # 7: no rate: skipped
         ok("effvla", "libero_spatial", 0.9, 100, data="expert:libero_spatial"),  # 8: other data, own row
     ])
@@ -143,7 +143,7 @@ def test_substrate_table_computes_se_pools_plus_and_joins_latency(tmp_path: Path
     lines = section(make_results.render(tmp_path), "Substrates at `sim` scale")
     header = next(line for line in lines if line.startswith("| substrate"))
     assert header == ("| substrate | scale | data | libero_spatial % | libero_object % | plus:libero_spatial % | "
-                      "plus:libero_object % | LIBERO-Plus pooled % | latency ms | train min | "
+                      "plus:libero_object % | LIBERO-Plus pooled % | latency ms | train min | train steps | "
                       "paper LIBERO-Plus % (l/l/l) | records |")
     eff = row(lines, "effvla", "sim", "-")
     assert eff[3] == "50.0 ± 2.24 (500)"                                    # sqrt(.25 / 500) = 2.24 points
@@ -151,11 +151,11 @@ def test_substrate_table_computes_se_pools_plus_and_joins_latency(tmp_path: Path
     assert eff[5:7] == ["40.0 ± 2.83 (300)", "20.0 ± 4.00 (100)"]
     assert eff[7] == f"35.0 ± {100 * math.sqrt(0.35 * 0.65 / 400):.2f} (400)"   # (120 + 20) / 400
     assert eff[8] == "4.00 ([latency.jsonl:2](results/latency.jsonl#L2))"  # same device beats faster elsewhere
-    assert eff[9:] == ["10", "79.8", "[policy_success.jsonl:1-5](results/policy_success.jsonl#L1-L5)"]
+    assert eff[9:] == ["10", "-", "79.8", "[policy_success.jsonl:1-5](results/policy_success.jsonl#L1-L5)"]
     oft = row(lines, "oft", "sim", "-")
     assert oft[3:5] == ["90.0 ± 3.00 (100)", "-"]
     assert oft[8] == "2.50 ([latency.jsonl:3](results/latency.jsonl#L3)) on GPU-B"
-    assert oft[10:] == ["79.0", "[policy_success.jsonl:6](results/policy_success.jsonl#L6)"]
+    assert oft[10:] == ["2000", "79.0", "[policy_success.jsonl:6](results/policy_success.jsonl#L6)"]
     other = row(lines, "effvla", "sim", "expert:libero_spatial")              # not pooled with the first row
     assert other[3] == "90.0 ± 3.00 (100)" and other[-1].startswith("[policy_success.jsonl:8]")
     assert not any(line.startswith("| pi0") for line in lines)
