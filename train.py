@@ -426,6 +426,7 @@ def train(a: argparse.Namespace) -> dict:
     first_step_s = 0.0
     logf = open(out / "log.jsonl", "a") if primary else open(os.devnull, "w")
     step, t_last, n_last, last_m = start_step, time.perf_counter(), 0, {}
+    host_s = 0.0   # time in batcher.get since the last log line: near step_time_s means the host sets the pace
     batch = b0
     try:
         while step < total:
@@ -444,7 +445,9 @@ def train(a: argparse.Namespace) -> dict:
             step += 1
             n_last += 1
             if step < total:
+                t_host = time.perf_counter()
                 batch = batcher.get(step)                # host work overlaps the device step
+                host_s += time.perf_counter() - t_host
             if step == start_step + 1:
                 jax.block_until_ready(params)
                 first_step_s = time.perf_counter() - t_start          # mostly compilation
@@ -477,7 +480,8 @@ def train(a: argparse.Namespace) -> dict:
                 mv = _to_float(m)
                 now = time.perf_counter()
                 dt = (now - t_last) / max(n_last, 1)
-                rec = {"step": step, **mv, "step_time_s": dt, "samples_per_s": a.batch / dt,
+                rec = {"step": step, **mv, "step_time_s": dt, "host_batch_s": host_s / max(n_last, 1),
+                       "samples_per_s": a.batch / dt,
                        "elapsed_s": now - t_start, "tflops": flops / dt / 1e12 if flops else None,
                        "mfu": flops / dt / peak if flops and peak else None}
                 log_line(logf, rec)
@@ -487,7 +491,7 @@ def train(a: argparse.Namespace) -> dict:
                         if isinstance(v, float) and math.isfinite(v):
                             rr.log(f"train/{k}", rr.Scalars(v))
                 last_m = rec
-                t_last, n_last = now, 0
+                t_last, n_last, host_s = now, 0, 0.0
                 if not np.isfinite(mv["loss"]):
                     raise FloatingPointError(f"loss is {mv['loss']} at step {step}")
             if bar:                                   # no loss shown until the first logged step
@@ -526,10 +530,14 @@ def throughput_record(a: argparse.Namespace, cfg, log_path: Path, start_step: in
     def median(key: str) -> float | None:
         v = [r[key] for r in steady if isinstance(r.get(key), (int, float))]
         return float(np.median(v)) if v else None
-    step_s = median("step_time_s")
+    step_s, host_s = median("step_time_s"), median("host_batch_s")
+    step_all = [r["step_time_s"] for r in steady if isinstance(r.get("step_time_s"), (int, float))]
     return {"kind": "train_run", "substrate": a.substrate, "scale": cfg.scale, "stage": a.stage,
             "batch": a.batch, "accum": a.accum, "samples_per_s": median("samples_per_s"), "mfu": median("mfu"),
             "tflops": median("tflops"), "step_ms": step_s * 1e3 if step_s is not None else None,
+            "host_batch_ms": host_s * 1e3 if host_s is not None else None,
+            # the spread over the run: a steady device gives a narrow one
+            "step_ms_p10_p90": [float(np.percentile(step_all, q)) * 1e3 for q in (10, 90)] if step_all else None,
             "steps": meta["step"], "train_minutes": meta["train_minutes"],
             "final_loss": lines[-1]["loss"] if lines else None, "params_m": n_params / 1e6,
             "compute_dtype": cfg.compute_dtype, "device": jax.devices()[0].device_kind,
@@ -629,6 +637,36 @@ def synthetic_step(cfg: policy.PolicyConfig, batch_size: int, accum: int, fsdp: 
     return fn, params, opt_state, jax.device_put(batch, shard[2]), flops
 
 
+def parse_barrier(spec: str | None) -> tuple[Path, int] | None:
+    """--barrier DIR:N -> (DIR, N)."""
+    if spec is None:
+        return None
+    d, sep, n = spec.rpartition(":")
+    if not sep or not d or not n.isdigit() or int(n) < 1:
+        raise SystemExit(f"train.py bench: --barrier wants DIR:N (N >= 1 processes), got {spec!r}")
+    return Path(d), int(n)
+
+
+def arrive_at_barrier(root: Path, name: str) -> Path:
+    """Mark this process as arrived at barrier `name` under `root` (also on failure, so no one waits for it)."""
+    d = root / name
+    d.mkdir(parents=True, exist_ok=True)
+    (d / f"{os.getpid()}").touch()
+    return d
+
+
+def wait_at_barrier(root: Path, n: int, name: str, timeout_s: float = 900.0) -> float:
+    """Arrive at barrier `name` under `root` and wait until `n` processes have (seconds waited)."""
+    d = arrive_at_barrier(root, name)
+    t0 = time.perf_counter()
+    while len(list(d.iterdir())) < n:
+        if time.perf_counter() - t0 > timeout_s:
+            raise SystemExit(f"train.py bench: only {len(list(d.iterdir()))} of {n} processes reached {d} "
+                             f"in {timeout_s:.0f} s")
+        time.sleep(0.05)
+    return time.perf_counter() - t0
+
+
 def bench(argv: list[str]) -> list[dict]:
     """Throughput on synthetic batches (no demos needed): one record per batch size."""
     p = argparse.ArgumentParser(prog="train.py bench")
@@ -646,7 +684,12 @@ def bench(argv: list[str]) -> list[dict]:
     p.add_argument("--record", default=None, help="append one JSON line per batch size here")
     p.add_argument("--full-vocab", action="store_true",
                    help="the full Qwen2.5 vocabulary instead of the scale's reduced one (sim: effvla_jax/vocab.py)")
+    p.add_argument("--tag", default=None, help="a label stored in each record (e.g. 'pair' for --barrier runs)")
+    p.add_argument("--barrier", default=None, metavar="DIR:N",
+                   help="after warm-up, wait until N processes have reached DIR before timing, so that benches "
+                        "sharing one GPU time the same seconds (bench/train_session.sh bench:sim:pair)")
     a = p.parse_args(argv)
+    barrier = parse_barrier(a.barrier)
     dt_name = a.compute_dtype or ("bfloat16" if on_gpu() else "float32")
     cfg = synthetic_config(a.substrate, a.scale, dt_name, a.scan_layers, a.attn_impl, a.full_vocab)
     mask = TS.stage_mask(a.stage)
@@ -658,7 +701,8 @@ def bench(argv: list[str]) -> list[dict]:
                                "scan_layers": a.scan_layers, "attn_impl": a.attn_impl or "xla",
                                "device": jax.devices()[0].device_kind, "compute_dtype": dt_name, "fsdp": a.fsdp,
                                "vocab_size": cfg.language.vocab_size, "date": time.strftime("%Y-%m-%d"),
-                               "git_commit": paths.git_commit(), "command": "python train.py bench " + " ".join(argv)}
+                               "git_commit": paths.git_commit(), "command": "python train.py bench " + " ".join(argv),
+                               **({"tag": a.tag} if a.tag else {})}
         try:
             fn, params, opt_state, dev_b, flops = synthetic_step(cfg, B, a.accum, a.fsdp, mask)
             oc_total = jnp.int32(SYNTHETIC_TOTAL_STEPS)
@@ -667,6 +711,8 @@ def bench(argv: list[str]) -> list[dict]:
                 params, opt_state, m = fn(params, opt_state, dev_b, jnp.int32(s), oc_total)
             jax.block_until_ready(m)
             rec["compile_s"] = time.perf_counter() - t0
+            if barrier:
+                rec["barrier_wait_s"] = wait_at_barrier(*barrier, f"b{B}")
             t0 = time.perf_counter()
             for s in range(a.steps):
                 params, opt_state, m = fn(params, opt_state, dev_b, jnp.int32(s + 2), oc_total)
@@ -682,6 +728,8 @@ def bench(argv: list[str]) -> list[dict]:
             except Exception:  # noqa: BLE001
                 pass
         except Exception as e:  # noqa: BLE001 - OOM is a result here, not a crash
+            if barrier and "barrier_wait_s" not in rec:
+                arrive_at_barrier(barrier[0], f"b{B}")
             msg = str(e)
             if "RESOURCE_EXHAUSTED" not in msg and "out of memory" not in msg.lower():
                 raise

@@ -9,6 +9,7 @@
 #   bash bench/train_session.sh plus:effvla:libero_spatial # the LIBERO-Plus grid of RUN/final (needs the --axes all pack)
 #   bash bench/train_session.sh bench:sim      (also bench:sim:vocab, :others, bench:lll, bench:lll:big, bench:lll:A)
 #   bash bench/train_session.sh trace:sim      # the device time of a sim training step, EffVLA vs OFT
+#   bash bench/train_session.sh bench:sim:pair # two sim trainings on one GPU at once, against each alone
 # On-the-fly data (no demos:* parts, nothing on disk): DATA=expert:libero_spatial,expert:libero_object makes
 # train.py generate the expert demos in its own process (then the train part's time includes them).
 # Knobs (environment): DATA (default: the demo directories under $WORK/demos), SCALE (sim), BATCH (64),
@@ -47,6 +48,19 @@ for part in "$@"; do
       for s in fast oft oft_tf_r4 effvla_r4 pi0 pi0_vlminit; do
         python train.py bench --substrate $s --scale sim --batches 64 --steps 5 --record "$RESULTS/train.jsonl"
       done ;;
+    # Two sim trainings sharing the GPU (two processes, timed over the same seconds by --barrier) against each
+    # alone: if the pair's summed samples/s beats one alone, two substrates can train side by side (~4 min, JAX only).
+    bench:sim:pair)
+      for s in effvla oft; do
+        python train.py bench --substrate $s --scale sim --batches 64 --steps 200 --tag solo \
+          --record "$RESULTS/train.jsonl" || exit 1
+      done
+      rm -rf /tmp/bench_pair
+      for s in effvla oft; do
+        XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 python train.py bench --substrate $s --scale sim --batches 64 --steps 200 \
+          --tag pair --barrier /tmp/bench_pair:2 --record "$RESULTS/train.jsonl" &
+      done
+      wait ;;
     # Where a sim training step's time goes (bench/train_trace.py: device time per kernel kind and HLO op),
     # EffVLA against OFT, whose steps have the same FLOPs but not the same time (~2 min, JAX only).
     trace:sim)

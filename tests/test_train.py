@@ -162,7 +162,9 @@ def test_resume_matches_uninterrupted(demo_dir, tmp_path):
     la = [json.loads(x) for x in (tmp_path / "full" / "log.jsonl").read_text().splitlines()]
     lb = [json.loads(x) for x in (tmp_path / "killed" / "log.jsonl").read_text().splitlines()]
     assert [r["loss"] for r in la] == [r["loss"] for r in lb if r["step"] != 3][:2] + [r["loss"] for r in lb][-2:]
-    assert all({"loss", "grad_norm", "lr", "step_time_s", "samples_per_s", "mfu"} <= r.keys() for r in la)
+    assert all({"loss", "grad_norm", "lr", "step_time_s", "host_batch_s", "samples_per_s", "mfu"} <= r.keys()
+               for r in la)
+    assert all(0 <= r["host_batch_s"] <= r["step_time_s"] for r in la)   # a part of the step's wall time
     # The checkpoint records what an evaluator needs.
     assert ma["obs"]["action_norm"]["kind"] == "none" and ma["obs"]["image_size"] == 32 and ma["step"] == 4
     # A second run into the same directory without --resume is refused.

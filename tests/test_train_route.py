@@ -37,6 +37,7 @@ def test_tiny_route_trains_on_the_fly_and_evaluates(tmp_path):
     assert (tr["substrate"], tr["scale"], tr["batch"], tr["steps"]) == ("effvla", "tiny", 2, 4)
     assert tr["samples_per_s"] > 0 and math.isfinite(tr["final_loss"]) and tr["git_commit"] == "route-test"
     assert "--data expert:libero_spatial:0" in tr["command"] and tr["device"] and tr["date"]
+    assert 0 <= tr["host_batch_ms"] <= tr["step_ms"] and tr["step_ms_p10_p90"][0] <= tr["step_ms_p10_p90"][1]
     log = _lines(results / "train_log_effvla_tiny.jsonl")
     steps = [x["step"] for x in log]          # (the --minutes calibration steps are not logged)
     assert steps == sorted(set(steps)) and steps[-1] == 4 and all(math.isfinite(x["loss"]) for x in log)

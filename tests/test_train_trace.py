@@ -34,3 +34,22 @@ def test_bench_and_trace_record_the_same_step(tmp_path):
 def test_trace_refuses_bad_sizes():
     with pytest.raises(SystemExit, match="--steps and --batch"):
         train_trace.main(["--scale", "tiny", "--steps", "0"])
+
+
+def test_bench_barrier_times_two_processes_over_the_same_seconds(tmp_path):
+    """bench:sim:pair's mechanism: two `train.py bench --barrier DIR:2` processes start timing together."""
+    import subprocess
+    out = tmp_path / "train.jsonl"
+    cmd = [sys.executable, "train.py", "bench", "--substrate", "oft", "--scale", "tiny", "--batches", "2",
+           "--steps", "1", "--tag", "pair", "--barrier", f"{tmp_path / 'bar'}:2", "--record", str(out)]
+    procs = [subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE) for _ in range(2)]
+    for p in procs:
+        assert p.wait(timeout=600) == 0, p.stderr.read().decode()[-2000:]
+    recs = [json.loads(x) for x in out.read_text().splitlines()]
+    assert len(recs) == 2 and all(r["tag"] == "pair" and r["fits"] and r["barrier_wait_s"] >= 0 for r in recs)
+    assert len(list((tmp_path / "bar" / "b2").iterdir())) == 2
+
+
+def test_bench_barrier_is_checked():
+    with pytest.raises(SystemExit, match="--barrier wants DIR:N"):
+        train.main(["bench", "--scale", "tiny", "--barrier", "nowhere"])
