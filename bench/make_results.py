@@ -1,8 +1,8 @@
 """Write bench/RESULTS.md from the records in bench/results/*.jsonl, so that no prose number drifts from
 the record it came from.
 
-    python bench/make_results.py            # rewrite bench/RESULTS.md
-    python bench/make_results.py --check    # exit 1 if bench/RESULTS.md is not what the records give
+    python bench/make_results.py            # rewrite bench/RESULTS.md and the README's substrate table
+    python bench/make_results.py --check    # exit 1 if either is not what the records give
 
 Every table row names its record as `file:line` (a link into bench/results/), and carries the device, date
 and commit the record holds. Each record file gets one table; the columns shown per file are listed in
@@ -40,6 +40,11 @@ from bench import paper  # noqa: E402
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 OUT_PATH = Path(__file__).resolve().parent / "RESULTS.md"
+README_PATH = Path(__file__).resolve().parents[1] / "README.md"
+# The README's substrate table sits between these lines and is rewritten from the records with RESULTS.md.
+README_BEGIN = "<!-- substrates: written by bench/make_results.py from the records; do not edit -->"
+README_END = "<!-- /substrates -->"
+COMPARISON_DATA = "expert:libero_spatial,expert:libero_object"   # issue 24's training data (docs/training.md)
 PROVENANCE = ("device", "date", "git_commit")
 
 
@@ -350,6 +355,59 @@ def render_substrates(rows: Rows | None, latency_rows: Rows, name: str = "policy
     return "\n".join(lines + markdown_table(header, table)) + "\n"
 
 
+
+# ----------------------------------------------------------------------------- the README's substrate table
+
+def short_cell(records: list[dict]) -> str:
+    """'86.0 ± 1.6': a pooled success cell without the episode count (the README's compact form)."""
+    if not records:
+        return "-"
+    p, n = pool(records)
+    return f"{100 * p:.1f} ± {100 * binomial_se(p, n):.1f}"
+
+
+def render_readme_substrates(rows: Rows | None, latency_rows: Rows, name: str = "policy_success.jsonl") -> str:
+    """The substrate comparison as the README shows it: one row per substrate trained at `sim` on
+    COMPARISON_DATA, in the paper's order, beside the paper's l/l/l numbers (RESULTS.md has every row)."""
+    groups = {k: v for k, v in group_success(rows or [], name).items() if k[1] == "sim" and k[2] == COMPARISON_DATA}
+    best = best_latency(latency_rows)
+    header = ["substrate (`sim`)", "libero_spatial %", "libero_object %", "LIBERO-Plus %", "steps", "ms / chunk",
+              "paper: LIBERO-Plus % / ms (l/l/l)"]
+    table = []
+    for key in sorted(groups, key=row_order):
+        recs = [r for _, r in groups[key]]
+        plus = [r for r in recs if suite_of(r).startswith("plus:")]
+        plus_suites = sorted({suite_of(r)[len("plus:"):].removeprefix("libero_") for r in plus})
+        lat = min((r["mean_ms"] for _, r in best.get(key[:2], {}).values()), default=None)
+        cell = paper.CELLS.get((key[0], "l/l/l"))
+        table.append([key[0], short_cell([r for r in recs if suite_of(r) == "libero_spatial"]),
+                      short_cell([r for r in recs if suite_of(r) == "libero_object"]),
+                      short_cell(plus) + (f" ({', '.join(plus_suites)})" if plus else ""),
+                      ", ".join(sorted({format_value(r.get("train_steps")) for r in recs})),
+                      "-" if lat is None else f"{lat:.2f}",
+                      "-" if cell is None else f"{cell.plus_pct:.1f} / {paper.latency_text(cell)}"])
+    if not table:
+        return f"No substrate trained on `{COMPARISON_DATA}` at `sim` in `{name}` yet."
+    return "\n".join(markdown_table(header, table))
+
+
+def update_readme(readme: str, table: str) -> str:
+    """The README text with its generated substrate block replaced by `table`."""
+    if readme.count(README_BEGIN) != 1 or readme.count(README_END) != 1:
+        raise SystemExit(f"make_results: README.md needs exactly one {README_BEGIN!r} and one {README_END!r} line")
+    head, rest = readme.split(README_BEGIN + "\n", 1)
+    _, tail = rest.split(README_END, 1)
+    return f"{head}{README_BEGIN}\n{table}\n{README_END}{tail}"
+
+
+def render_readme(results_dir: Path = RESULTS_DIR, readme_path: Path = README_PATH) -> str:
+    """README.md as the records give it (only the generated block changes)."""
+    rows = {n: read_records(results_dir / n) for n in ("policy_success.jsonl", "latency.jsonl")
+            if (results_dir / n).exists()}
+    table = render_readme_substrates(rows.get("policy_success.jsonl"), rows.get("latency.jsonl", []))
+    return update_readme(readme_path.read_text(), table)
+
+
 # ----------------------------------------------------------------------------- the whole file
 
 def render(results_dir: Path = RESULTS_DIR) -> str:
@@ -375,18 +433,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--check", action="store_true", help="exit 1 if RESULTS.md differs from the records")
     p.add_argument("--results", type=Path, default=RESULTS_DIR, help="folder of *.jsonl records")
     p.add_argument("--out", type=Path, default=OUT_PATH)
+    p.add_argument("--readme", type=Path, default=README_PATH, help="the README whose substrate table is rewritten")
     a = p.parse_args(argv)
     if not a.results.is_dir():
         print(f"make_results: no folder {a.results}", file=sys.stderr)
         return 2
     text = render(a.results)
+    readme = render_readme(a.results, a.readme)
     if a.check:
-        if not a.out.exists() or a.out.read_text() != text:
-            print(f"{a.out} is out of date: run python bench/make_results.py", file=sys.stderr)
-            return 1
-        return 0
+        stale = [p for p, t in ((a.out, text), (a.readme, readme)) if not p.exists() or p.read_text() != t]
+        for path in stale:
+            print(f"{path} is out of date: run python bench/make_results.py", file=sys.stderr)
+        return 1 if stale else 0
     a.out.write_text(text)
-    print(f"wrote {a.out} ({text.count(chr(10))} lines)")
+    a.readme.write_text(readme)
+    print(f"wrote {a.out} ({text.count(chr(10))} lines) and the substrate table of {a.readme}")
     return 0
 
 

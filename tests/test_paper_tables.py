@@ -172,3 +172,33 @@ def test_no_policy_success_file_is_one_line(tmp_path: Path):
     write(tmp_path / "latency.jsonl", [lat("effvla", "sim", 1.0)])
     lines = [line for line in section(make_results.render(tmp_path), "Substrates at `sim` scale") if line.strip()]
     assert len(lines) == 2 and lines[1].startswith("No `policy_success.jsonl` yet")
+
+
+def test_readme_block_shows_the_comparison_data_rows_only(tmp_path: Path):
+    data = make_results.COMPARISON_DATA
+    write(tmp_path / "policy_success.jsonl", [
+        ok("effvla", "libero_spatial", 0.86, 500, data=data, train_steps=18700),
+        ok("effvla", "libero_object", 0.972, 500, data=data, train_steps=18700),
+        ok("effvla", "plus:libero_spatial", 0.4, 2450, data=data, train_steps=18700),
+        ok("effvla", "plus:libero_object", 0.6, 2450, data=data, train_steps=18700),
+        ok("oft", "libero_spatial", 0.5, 500, data=data, train_steps=13830),
+        ok("effvla", "libero_spatial", 0.7, 500, data="expert:libero_spatial"),     # other data: RESULTS.md only
+    ])
+    write(tmp_path / "latency.jsonl", [lat("effvla", "sim", 2.49), lat("effvla", "sim", 3.1, device="GPU-B")])
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# x\n\n{make_results.README_BEGIN}\nstale\n{make_results.README_END}\n\nafter\n")
+    text = make_results.render_readme(tmp_path, readme)
+    assert text.startswith("# x\n\n") and text.endswith(f"{make_results.README_END}\n\nafter\n") and "stale" not in text
+    lines = [line for line in text.splitlines() if line.startswith("| ")]
+    assert [line.split(" | ")[0] for line in lines[1:]] == ["| oft", "| effvla"]        # the paper's order
+    eff = lines[2].strip("| ").split(" | ")
+    assert eff == ["effvla", "86.0 ± 1.6", "97.2 ± 0.7", "50.0 ± 0.7 (object, spatial)", "18700", "2.49", "79.8 / 39.2"]
+    oft = lines[1].strip("| ").split(" | ")
+    assert oft[1:6] == ["50.0 ± 2.2", "-", "-", "13830", "-"] and oft[6] == "79.0 / 40.1"
+    assert make_results.update_readme(text, "T").count(make_results.README_BEGIN) == 1
+    with pytest.raises(SystemExit, match="needs exactly one"):
+        make_results.update_readme("no markers\n", "T")
+
+
+def test_readme_block_is_what_the_records_give():
+    assert (make_results.README_PATH.read_text() == make_results.render_readme()), "run python bench/make_results.py"
