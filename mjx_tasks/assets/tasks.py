@@ -33,7 +33,17 @@ def load_task(suite: str, index: int) -> dict[str, Any]:
 def init_states(suite: str, index: int, m: mujoco.MjModel) -> np.ndarray:
     """A task's stored init states [50, 1 + nq + nv] in the layout of `m`: its own scene, that scene with
     distractors (parked at qpos0), or the suite's union scene (scene_union.map_states)."""
-    states = np.load(paths.task_dir(suite) / f"{index:02d}_init.npy")
+    return states_in_model(np.load(paths.task_dir(suite) / f"{index:02d}_init.npy"), suite, index, m)
+
+
+def own_state_width(suite: str, index: int) -> int:
+    """1 + nq + nv of a task's own scene: the width of its stored states (and of the reference's)."""
+    return int(np.load(paths.task_dir(suite) / f"{index:02d}_init.npy", mmap_mode="r").shape[1])
+
+
+def states_in_model(states: np.ndarray, suite: str, index: int, m: mujoco.MjModel) -> np.ndarray:
+    """States [N, 1 + nq + nv] in the task's own scene's layout, moved to the layout of `m` as `init_states`
+    moves the stored ones."""
     union = scene_union.union_suite(m)
     if union is None:
         return scene_distractors.pad_states(states, m)

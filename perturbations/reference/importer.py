@@ -8,6 +8,7 @@ What is read, all under <checkout>/libero/libero/:
   bddl_files/<suite>/*.bddl            base tasks (regions, objects, fixtures); `_language_K` rewrites;
                                        layout tasks' regions and added objects; light/background scene classes
   envs/robots/*.py                     robot variants' init_qpos (robots.py)
+  init_files/libero_newobj/<suite>/    shift layout tasks' stored start states (init_files.py), where present
 Camera, robot and noise tasks load their base's BDDL (names.bddl_file), so only their names are read.
 Nothing of the checkout is imported or executed.
 """
@@ -19,7 +20,7 @@ import lzma
 import subprocess
 from pathlib import Path
 
-from perturbations.reference import bddl, names, robots
+from perturbations.reference import bddl, init_files, names, robots
 from perturbations.reference.table import FORMAT, table_path
 
 PACKAGE = Path("libero") / "libero"
@@ -74,6 +75,7 @@ class _Reader:
     """BDDL files of one suite, each parsed once."""
 
     def __init__(self, pkg: Path, suite: str):
+        self.pkg, self.suite = pkg, suite
         self.dir, self.cache = pkg / "bddl_files" / suite, {}
 
     def __call__(self, filename: str) -> bddl.Problem:
@@ -131,6 +133,11 @@ def _row(parts: names.NameParts, axis: str, entry: dict, base_i: int, read: _Rea
         row["sc"] = read(names.bddl_file(entry["name"])).problem
     elif axis == "layout":
         row.update(_layout_fields(parts, read(names.bddl_file(entry["name"])), base_problem))
+        start = init_files.state_path(read.pkg, read.suite, entry["name"])
+        if not parts.add and start.exists():
+            # 7 decimals: below the float32 the env runs in, for positions of ~1 m and unit quaternions.
+            # Add tasks' states hold the reference's new objects (its asset pack): not kept.
+            row["st"] = [round(float(x), 7) for x in init_files.read_state(start)]
     return row
 
 

@@ -30,11 +30,14 @@ policy gets, `provenance` what is the reference's and what is ours ({"source": "
              tasks whose offsets move fixture regions are "partial" with `fixtures_not_moved`;
              add (`_add_N`): our parked distractors (SceneEdits(distractors=5)) at the reference's table
              points, upright, as many as the task adds: "ours", the reference's new meshes are in its pack.
-Every world starts from init state 0 of its base task (benchmark `get_task_init_states`); layout tasks in
-the reference start from a re-sampled state (init_files/libero_newobj, in its repository for all 1,525 of
-them but not read here yet: the state layout of its model, add tasks with its new objects), so ours
-keep init state 0's objects, moved as above. Nothing here is random except what the reference leaves to
-its asset pack or its per-frame noise; those draws are fixed by (suite, task index, seed).
+Every world starts from init state 0 of its base task (benchmark `get_task_init_states`), except that
+layout tasks in the reference start from their own stored state (init_files/libero_newobj, one per task):
+a shift task that moves no fixture starts from exactly that state when the table holds it (`Layout.start`,
+init_files.py; the arm at its stored nominal pose, the objects where the reference's sampler put them,
+which is not init state 0's objects plus the offsets), the others from init state 0 moved as above (their
+states hold objects at moved fixtures; add tasks' hold the reference's new objects). Nothing here is random
+except what the reference leaves to its asset pack or its per-frame noise; those draws are fixed by
+(suite, task index, seed).
 """
 from __future__ import annotations
 
@@ -50,7 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_tasks.assets import paths, scene_distractors
-from mjx_tasks.assets.tasks import init_states
+from mjx_tasks.assets.tasks import init_states, own_state_width, states_in_model
 from mjx_tasks.sim.perturbation import Perturbation
 from perturbations import background, camera, cells, init, light, noise
 from perturbations.base import SceneInfo
@@ -273,6 +276,24 @@ def _gaps(scene: SceneInfo, pos: int, points: np.ndarray, radii: np.ndarray, oth
     return fixture, pair
 
 
+STATE_FILES = "init_files/libero_newobj"
+
+
+def _stored_start(task: Task, scene: SceneInfo, fixtures: list[str]) -> tuple[np.ndarray | None, str]:
+    """(qpos [nq] of the reference's stored start state in the scene's layout, or None and why not). Fixture
+    moves rule it out: the state holds objects at the moved fixtures, which ours keep in place."""
+    start = task.layout.start
+    if start is None:
+        return None, f"not in the table (re-import from a checkout with {STATE_FILES})"
+    if fixtures:
+        return None, "its objects sit at fixtures that ours keep in place"
+    width = own_state_width(task.suite, task.base)
+    if len(start) != width:
+        return None, f"{len(start)} numbers, the base task's scene has {width}"
+    return states_in_model(np.asarray(start, np.float64)[None], task.suite, task.base,
+                           scene.mj_model)[0, 1:1 + scene.mj_model.nq], ""
+
+
 def _shift(task: Task, base: BaseTask, scene: SceneInfo, pos: int) -> tuple[Perturbation, dict]:
     tb = tables(scene)
     offsets, index = task.layout.offset_map(), _objects(scene)
@@ -291,13 +312,21 @@ def _shift(task: Task, base: BaseTask, scene: SceneInfo, pos: int) -> tuple[Pert
     for i in np.flatnonzero(~own):         # what rests on a moved object moves with it (its support's shift)
         if root[i] >= 0 and own[root[i]]:
             shift[i] = shift[root[i]]
+    moved = np.any(shift != 0, axis=1)
+    stored, why_not = _stored_start(task, scene, fixtures)
+    if stored is not None:
+        # The reference's own start: objects where its sampler put them in the moved regions, the arm at its
+        # stored (nominal) pose; qvel stays init state 0's (both are at rest).
+        pert = Perturbation(qpos_delta=jnp.asarray(stored - _start_qpos(scene, task.base), jnp.float32),
+                            layout={"shifted": jnp.asarray(moved), "placed": jnp.zeros(len(tb.d_names), bool)})
+        return pert, {"source": "reference", "start_state": "reference",
+                      "notes": [f"init state: the reference's stored start state ({STATE_FILES})"]}
     delta = np.zeros(scene.mj_model.nq)
     for i, a in enumerate(tb.obj_qadr):
         delta[a:a + 2] = shift[i]
-    moved = np.any(shift != 0, axis=1)
     notes = ["init state: the base task's state 0 with objects moved by their regions' offsets (the reference "
-             "samples a new state in the moved regions)"]
-    prov: dict[str, Any] = {"source": "reference"}
+             f"starts from its stored state: {why_not})"]
+    prov: dict[str, Any] = {"source": "reference", "start_state": "ours"}
     # Diagnostic: a moved object now (deeper) into an obstacle or another object, where the reference's
     # re-sampled state would be collision-free; circles are conservative, so only a worse overlap counts.
     q0 = _start_qpos(scene, task.base)

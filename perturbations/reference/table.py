@@ -90,9 +90,9 @@ class Layout:
     `:init` region (bddl_base_domain.py `_add_placement_initializer`: fixtures take the region's yaw range,
     movable objects their own class's rotation) and runs the task from ONE stored state so sampled
     (benchmark `get_task_init_states`: init_files/libero_newobj/<suite>/<name>.pruned_init, one pickled
-    state per task in its repository, in its model's layout; not read here yet). A shift task moves region
-    centres (offsets); an add task keeps them and adds 1..5 objects ((N - 1) // 6 + 1 for N = 1..30 in the
-    reference's files) on point regions."""
+    state per task in its repository, in its model's layout: `start` of shift tasks, init_files.py). A shift
+    task moves region centres (offsets); an add task keeps them and adds 1..5 objects ((N - 1) // 6 + 1 for
+    N = 1..30 in the reference's files) on point regions."""
     kind: str              # "add" or "shift"
     variant: int           # add: N of `_add_N`; shift: K of `_levelK_sampleJ`
     sample: int = 0        # shift: J
@@ -101,6 +101,7 @@ class Layout:
     offsets: tuple[tuple[str, float, float], ...] = ()        # (key, dx, dy): centre minus the base's
     yaw: tuple[tuple[str, float, float], ...] = ()
     added: tuple[AddedObject, ...] = ()
+    start: tuple[float, ...] | None = None   # shift: the reference's stored state [time, qpos, qvel], if imported
 
     def offset_map(self) -> dict[str, tuple[float, float]]:
         return {k: (dx, dy) for k, dx, dy in self.offsets}
@@ -231,7 +232,8 @@ def _layout(row: dict, base: dict) -> Layout:
                   yaw=tuple((k, lo, hi) for k, (lo, hi) in row.get("y", {}).items()), added=added)
     if "add" in ly:
         return Layout(kind="add", variant=ly["add"], **common)
-    return Layout(kind="shift", variant=ly["level"], sample=ly["sample"], moved=ly["moved"], **common)
+    return Layout(kind="shift", variant=ly["level"], sample=ly["sample"], moved=ly["moved"],
+                  start=tuple(row["st"]) if "st" in row else None, **common)
 
 
 def _task(suite: str, i: int, row: dict, bases: list, robots: dict) -> Task:

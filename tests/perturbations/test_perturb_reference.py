@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
 import subprocess
 import sys
 from pathlib import Path
@@ -16,7 +17,7 @@ from scipy.spatial.transform import Rotation
 
 from perturbations.reference import (IMPORT_COMMAND, TableMissing, build, import_checkout, load_table, names,
                                      weighted_mean, weighted_total)
-from perturbations.reference import bddl as bddl_lib
+from perturbations.reference import bddl as bddl_lib, init_files
 
 REPO = Path(__file__).resolve().parents[2]
 SPATIAL = names.LIBERO_TASKS["libero_spatial"][0]
@@ -97,6 +98,9 @@ ENTRIES = {
 }
 
 
+START = np.concatenate([[0.0], np.linspace(-1.0, 1.0, 91) + 1e-9])   # a stored state [time, qpos, qvel]
+
+
 def _write(path: Path, text: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(text)
@@ -127,6 +131,9 @@ def make_checkout(root: Path, entries: dict = ENTRIES, task_map: dict | None = N
     add_init = INIT + [("On", k, f"main_table_add_object_region_{i}") for i, k in enumerate(ADDED)]
     _write(sp / f"{SPATIAL}_add_8.bddl", _bddl("LIBERO_Tabletop_Manipulation", "pick the bowl", add_regions,
                                                FIXTURES, add_objects, add_init))
+    newobj = pkg / "init_files" / "libero_newobj" / "libero_spatial"
+    init_files.write_state(newobj / f"{SPATIAL}_level2_sample1.pruned_init", START)
+    init_files.write_state(newobj / f"{SPATIAL}_add_8.pruned_init", np.arange(200.0))   # holds new objects: not kept
     ten = pkg / "bddl_files" / "libero_10"
     _write(ten / f"{KITCHEN}.bddl", _bddl("LIBERO_Kitchen_Tabletop_Manipulation", "Turn it on", **base))
     _write(ten / f"{LIVING}.bddl", _bddl("LIBERO_Living_Room_Tabletop_Manipulation", "Put both", **base))
@@ -299,6 +306,19 @@ def test_layout_shift_offsets_from_the_bddl(table):
     assert lay.added == ()
 
 
+def test_layout_shift_tasks_carry_the_stored_start_state(table, tmp_path):
+    shift, add = _by_suffix(table, "_level2_sample1"), _by_suffix(table, "_add_8")
+    assert shift.layout.start == tuple(round(float(x), 7) for x in START) and add.layout.start is None
+    # the reference's file format (torch's zip archive around a pickled array) and a plain pickle both read
+    path = init_files.write_state(tmp_path / "x.pruned_init", START[None])
+    np.testing.assert_array_equal(init_files.read_state(path), START)
+    (tmp_path / "plain.pruned_init").write_bytes(pickle.dumps(START))
+    np.testing.assert_array_equal(init_files.read_state(tmp_path / "plain.pruned_init"), START)
+    (tmp_path / "evil.pruned_init").write_bytes(pickle.dumps(Path("x")))       # only numpy may be rebuilt
+    with pytest.raises(pickle.UnpicklingError, match="numpy arrays only"):
+        init_files.read_state(tmp_path / "evil.pruned_init")
+
+
 def test_layout_added_objects_at_their_table_points(table):
     lay = _by_suffix(table, "_add_8").layout
     assert (lay.kind, lay.variant) == ("add", 8)
@@ -425,6 +445,8 @@ def test_real_checkout(tmp_path):
     assert {a: n for (a,), n in t.counts("axis").items()} == {
         "camera": 1599, "robot": 1550, "language": 1537, "light": 1142, "background": 1076, "noise": 1601,
         "layout": 1525}
+    shift = [task for task in t.select(axis="layout") if task.layout.kind == "shift"]
+    assert len(shift) == 696 and all(task.layout.start is not None for task in shift)   # init_files/libero_newobj
     for task in t.select(axis="robot"):          # MountedPanda{K}: nominal + r u, r = 0.1 * ceil(K / 100)
         nominal = np.array([0, -0.161037389, 0, -2.44459747, 0, 2.2267522, np.pi / 4])
         r = np.linalg.norm(np.array(task.robot_qpos) - nominal)

@@ -4,13 +4,16 @@ reference's parameters, checked against its formulas (written here from sylvestf
 the plan groups tasks by scene and axis."""
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
 from mjx_tasks.assets import scene as scene_lib, scene_distractors
-from mjx_tasks.assets.tasks import scene_info_from_cache
+from mjx_tasks.assets import paths
+from mjx_tasks.assets.tasks import init_states, scene_info_from_cache, states_in_model
 from perturbations import camera, cells, init, noise
 from perturbations.layout_geometry import tables
 from perturbations.reference import AddedObject, BaseTask, CameraView, Layout, ReferenceTable, Task, names
@@ -230,6 +233,42 @@ def test_layout_shift_carries_stacks_and_flags_fixtures(scene):
     prov = w.provenance
     assert prov["source"] == "partial" and prov["fixtures_not_moved"] == ["wooden_cabinet_1"]
     assert any("akita_black_bowl_2" in n for n in prov["notes"])
+
+
+def _stored(base: int, moves: dict) -> tuple[float, ...]:
+    """A stored start state in the base task's own scene layout (as the reference's files hold it): its init
+    state 0 with the arm at the nominal pose and the named objects' xy moved."""
+    state = np.load(paths.task_dir(SPATIAL) / f"{base:02d}_init.npy")[0].copy()
+    own = scene_info_from_cache(SPATIAL, (base,))
+    state[1:8] = own.nominal_arm_qpos
+    tb = tables(own)
+    for inst, dxy in moves.items():
+        a = tb.obj_qadr[tb.obj_names.index(inst + "_main")]
+        state[1 + a:3 + a] += dxy
+    return tuple(state)
+
+
+def test_layout_shift_starts_from_the_stored_state_where_it_can(scene):
+    moved = {"akita_black_bowl_1": (0.011, -0.02), "cookies_1": (-0.013, 0.004)}
+    start = _stored(0, moved)
+    task = dataclasses.replace(_named("_level2_sample1", base=0),
+                               layout=dataclasses.replace(_shift(SHIFT0), start=start))
+    w = _world(task, scene)
+    m = scene.mj_model
+    begin = init_states(SPATIAL, 0, m)[0, 1:1 + m.nq] + np.asarray(w.perturbation.qpos_delta, np.float64)
+    expect = states_in_model(np.asarray(start)[None], SPATIAL, 0, m)[0, 1:1 + m.nq]     # distractors parked
+    np.testing.assert_allclose(begin, expect, atol=2e-6)
+    np.testing.assert_allclose(begin[:7], scene.nominal_arm_qpos, atol=2e-6)         # the arm: the stored pose
+    assert w.provenance["start_state"] == "reference" and w.provenance["source"] == "reference"
+    assert [tables(scene).obj_names[i] for i in np.flatnonzero(w.perturbation.layout["shifted"])] == [
+        "akita_black_bowl_1_main", "cookies_1_main"]
+    # moved fixtures (base 3: the cabinet's region) or a state of another model: our shifted state 0, and why
+    for t, why in ((dataclasses.replace(_named("_level2_sample1", base=3),
+                                        layout=dataclasses.replace(_shift(SHIFT3), start=_stored(3, {}))), "fixtures"),
+                   (dataclasses.replace(task, layout=dataclasses.replace(task.layout, start=start[:-1])), "numbers")):
+        w = _world(t, scene)
+        assert w.provenance["start_state"] == "ours" and why in w.provenance["notes"][0]
+        assert not np.asarray(w.perturbation.qpos_delta)[:7].any()                    # the arm stays state 0's
 
 
 def test_layout_add_places_distractors_at_the_named_points(scene):
