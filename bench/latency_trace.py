@@ -172,14 +172,23 @@ def main(argv: list[str] | None = None) -> dict:
     rec = latency.record({"substrate": a.substrate, "scale": a.scale, "dtype": a.dtype,
                           "attn_impl": a.attn_impl, "layout": a.layout, **summary},
                          "python bench/latency_trace.py " + " ".join(sys.argv[1:] if argv is None else argv), a.tag)
-    print(f"{a.substrate} {a.scale} on {jax.devices()[0].device_kind}: wall {summary['wall_ms_mean']:.2f} ms/call, "
-          f"device busy {summary['device_busy_ms_per_call']:.2f} ms/call over {summary['kernels_per_call']:.0f} "
-          f"kernels; by kind {summary['by_kind_ms_per_call']}; host call -> first kernel "
-          f"{summary['host_to_first_kernel_ms'] if summary['host_to_first_kernel_ms'] is not None else float('nan'):.2f} ms")
-    for n, ms in summary["top_kernels_ms_per_call"][:12]:
+    first = summary["host_to_first_kernel_ms"]
+    return emit(rec, f"{a.substrate} {a.scale} on {jax.devices()[0].device_kind}: wall {summary['wall_ms_mean']:.2f} "
+                f"ms/call, device busy {summary['device_busy_ms_per_call']:.2f} ms/call over "
+                f"{summary['kernels_per_call']:.0f} kernels; by kind {summary['by_kind_ms_per_call']}; host call -> "
+                f"first kernel {first if first is not None else float('nan'):.2f} ms",
+                summary["top_kernels_ms_per_call"][:12], a.out)
+
+
+def emit(rec: dict, headline: str, top: list, out: str | None) -> dict:
+    """Print a trace's headline and its top rows ([name, ms]), append the record to `out` if given."""
+    from effvla_jax import latency
+
+    print(headline)
+    for n, ms in top:
         print(f"  {ms:8.3f} ms  {n}")
-    if a.out:
-        latency.append_jsonl(a.out, [rec])
+    if out:
+        latency.append_jsonl(out, [rec])
     return rec
 
 

@@ -81,15 +81,11 @@ def main(argv: list[str] | None = None) -> dict:
                           "compute_dtype": a.compute_dtype, "attn_impl": a.attn_impl, "flops_per_step": flops,
                           **summary},
                          "python bench/train_trace.py " + " ".join(sys.argv[1:] if argv is None else argv), a.tag)
-    busy = summary["device_busy_ms_per_step"]
-    print(f"{a.substrate} {a.scale} batch {a.batch} on {jax.devices()[0].device_kind}: wall "
-          f"{summary['wall_ms_mean']:.2f} ms/step, device busy {busy:.2f} ms/step over "
-          f"{summary['kernels_per_step']:.0f} kernels; by kind {summary['by_kind_ms_per_step']}")
-    for n, ms in summary["top_hlo_ops_ms_per_step"][:15]:
-        print(f"  {ms:8.3f} ms  {n}")
-    if a.out:
-        latency.append_jsonl(a.out, [rec])
-    return rec
+    return latency_trace.emit(rec, f"{a.substrate} {a.scale} batch {a.batch} on {jax.devices()[0].device_kind}: wall "
+                              f"{summary['wall_ms_mean']:.2f} ms/step, device busy "
+                              f"{summary['device_busy_ms_per_step']:.2f} ms/step over {summary['kernels_per_step']:.0f} "
+                              f"kernels; by kind {summary['by_kind_ms_per_step']}",
+                              summary["top_hlo_ops_ms_per_step"][:15], a.out)
 
 
 if __name__ == "__main__":
