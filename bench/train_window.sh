@@ -5,7 +5,8 @@
 #   then:     bash bench/train_window.sh poll            (again within the machine's idle release, until "chain done")
 # Packs staged by earlier calls in /tmp/carry are unpacked too, so a lean call 3 need not carry them.
 # `start` installs the payload, copies the tree to /tmp/repo (later calls re-sync the working tree under a
-# running job), unpacks the scene packs and runs `bench/train_session.sh PART...` in its own process session,
+# running job), unpacks the scene packs, checks that every part's scenes are there (`carry check`: one line
+# naming the pack to carry if not), and runs `bench/train_session.sh PART...` in its own process session,
 # so it outlives the call; `poll` waits up to POLL_S (540) seconds for it, prints the log's tail and copies
 # the records to $OUT each time, so a machine lost mid-chain still leaves what finished.
 # The environment of `start` (DATA, SESSION_MINUTES, EVAL_TIME_BUDGET, ...) goes to train_session.sh;
@@ -24,6 +25,28 @@ poll() {
   kill -0 "$(cat /tmp/chain.pid 2>/dev/null)" 2>/dev/null && echo "=== chain running" || echo "=== chain done"
   [ -n "${OUT:-}" ] && cp "$R"/*.jsonl "$R"/*.json "$R"/*.csv "$R/chain.log" "$OUT/" 2>/dev/null
   ls -la "$R"
+}
+# `carry check` for the scenes the parts read (eval:/plus: parts, expert:SUITE data, demos:SUITE), each once.
+check_scenes() {
+  local part suite union specs=() seen=" "
+  for part in "$@"; do
+    case "$part" in
+      eval:*) specs+=("${part##*:}|${EVAL_FLAGS:-}|") ;;
+      plus:*) specs+=("${part##*:}|${EVAL_FLAGS:-}|${PLUS_AXES:-all}") ;;
+      demos:*) suite=${part#demos:}; specs+=("${suite%%:*}|${DEMO_FLAGS:-}|") ;;
+    esac
+  done
+  local data=${DATA:-}
+  for suite in ${data//,/ }; do
+    [[ "$suite" == expert:* ]] && suite=${suite#expert:} && specs+=("${suite%%:*}|${TRAIN_FLAGS:-}|")
+  done
+  for spec in ${specs[@]+"${specs[@]}"}; do
+    IFS='|' read -r suite flags axes <<< "$spec"
+    union=""; [[ " $flags " == *" --union-scenes "* ]] && union=--union
+    [[ "$seen" == *" $suite$union$axes "* ]] && continue
+    seen+="$suite$union$axes "
+    python -m mjx_tasks.eval.carry check --suites "$suite" $union ${axes:+--axes "$axes"} || return 1
+  done
 }
 case "${1:-}" in
   start)
@@ -48,9 +71,12 @@ case "${1:-}" in
     export PYTHONPATH=/tmp/site:/tmp/repo RESULTS=$R
     python -c "import mujoco, warp, mujoco.mjx, train, eval; from effvla_jax.tokenizer import QwenTokenizer; QwenTokenizer.load()" \
       || { echo "train_window: preflight failed (above); nothing started" >&2; exit 1; }
+    # The packs, then what each part reads: a bundle missing here would stop the chain minutes in.
+    bash bench/gpu_session.sh unpack > "$R/unpack.log" 2>&1 || { cat "$R/unpack.log"; exit 1; }
+    check_scenes "$@" || { echo "train_window: preflight failed (above); nothing started" >&2; exit 1; }
     echo "preflight ok: commit ${EFFVLA_COMMIT:-(working tree)}"
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null
-    setsid nohup bash -c 'echo $$ > /tmp/chain.pid; bash bench/gpu_session.sh unpack; bash bench/train_session.sh "$@"; echo "=== chain exit $?"' \
+    setsid nohup bash -c 'echo $$ > /tmp/chain.pid; bash bench/train_session.sh "$@"; echo "=== chain exit $?"' \
       chain "$@" > "$R/chain.log" 2>&1 < /dev/null &
     sleep 5
     poll ;;

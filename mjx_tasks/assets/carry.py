@@ -79,6 +79,20 @@ def pack_files(suites: list[str], edits: scene.SceneEdits = scene.DEFAULT_EDITS,
     return files, sizes
 
 
+def check(suites: list[str], edits: scene.SceneEdits = scene.DEFAULT_EDITS, union: bool = False) -> str:
+    """What a pack of `suites` would hold is in this cache (a machine that cannot export, e.g. the GPU one,
+    has what a run reads): a one-line summary, or FileNotFoundError naming the first file that is missing."""
+    try:
+        files, sizes = pack_files(suites, edits, union)
+    except ImportError as e:    # a task spec is missing, and the LIBERO packages that export it too
+        raise FileNotFoundError(f"a task of {', '.join(suites)} is not in the cache and cannot be exported here "
+                                f"({e})") from None
+    missing = [f for f in files if not f.exists()]
+    if missing:
+        raise FileNotFoundError(f"{missing[0]} is not in the cache")
+    return f"{len(files)} files, {len(sizes)} scene bundle(s) present"
+
+
 def unpack(archive: Path) -> Path:
     root = paths.cache_root()
     root.mkdir(parents=True, exist_ok=True)
@@ -102,17 +116,18 @@ def main(argv: list[str] | None = None, axes_edits: Callable[[str], dict] | None
     in (by mjx_tasks.eval.carry)."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
-    pk = sub.add_parser("pack")
-    pk.add_argument("--suites", default="libero_spatial", help="e.g. 'libero_spatial,libero_goal' or, for a "
-                    "subset of tasks, 'libero_object:0-2'")
+    which = argparse.ArgumentParser(add_help=False)   # the scenes a pack holds (or a check looks for)
+    which.add_argument("--suites", default="libero_spatial", help="e.g. 'libero_spatial,libero_goal' or, for a "
+                       "subset of tasks, 'libero_object:0-2'")
+    which.add_argument("--axes", default=None,
+                       help="the bundles built with the scene edits these LIBERO-Plus axes need (e.g. 'all'; "
+                            "perturbations.cells.env_requirements; run it as python -m mjx_tasks.eval.carry) "
+                            "instead of the default ones")
+    which.add_argument("--union", action="store_true",
+                       help="a suite that has a union scene (libero_object) as that one scene, for "
+                            "EnvConfig(union_scene=True), instead of its tasks' own scenes")
+    pk = sub.add_parser("pack", parents=[which])
     pk.add_argument("--out", required=True, type=Path)
-    pk.add_argument("--axes", default=None,
-                    help="pack the bundles built with the scene edits these LIBERO-Plus axes need (e.g. 'all'; "
-                         "perturbations.cells.env_requirements; run it as python -m mjx_tasks.eval.carry) "
-                         "instead of the default ones")
-    pk.add_argument("--union", action="store_true",
-                    help="pack a suite that has a union scene (libero_object) as that one scene, for "
-                         "EnvConfig(union_scene=True), instead of its tasks' own scenes")
     pk.add_argument("--protocol", default="bands", choices=["bands", "libero-plus"],
                     help="libero-plus: what `eval.py --protocol libero-plus` reads: the imported task table "
                          "(as libero_plus/tasks.json) and each scene's bundle with the edits of its reference "
@@ -120,7 +135,20 @@ def main(argv: list[str] | None = None, axes_edits: Callable[[str], dict] | None
     pk.add_argument("--table", default=None, help="--protocol libero-plus: the task table (default: the cache's)")
     up = sub.add_parser("unpack")
     up.add_argument("archive", type=Path)
+    sub.add_parser("check", parents=[which],
+                   help="exit 1 in one line if this cache lacks what such a pack holds (before a GPU chain starts)")
     a = p.parse_args(argv)
+    if a.cmd == "check":
+        if a.axes and axes_edits is None:
+            p.error("--axes needs the perturbation axes: run python -m mjx_tasks.eval.carry check ... --axes ...")
+        edits = scene.SceneEdits(**axes_edits(a.axes)) if a.axes else scene.DEFAULT_EDITS
+        what = f"--suites {a.suites}" + (f" --axes {a.axes}" if a.axes else "") + (" --union" if a.union else "")
+        try:
+            print(f"carry check {what}: {check(a.suites.split(','), edits, a.union)}")
+        except FileNotFoundError as e:
+            raise SystemExit(f"carry check {what}: {str(e).splitlines()[0]}; carry the pack of `python -m "
+                             f"mjx_tasks.eval.carry pack {what} --out ...`") from None
+        return
     if a.cmd == "pack":
         edits, per_scene, extra = scene.DEFAULT_EDITS, None, []
         suites = a.suites.split(",")
