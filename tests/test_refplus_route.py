@@ -5,7 +5,6 @@ constructed LIBERO-plus checkout of tests/perturbations/test_perturb_reference.p
 language tasks, so the scene's default bundle), the run capped by REFPLUS_FLAGS."""
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import subprocess
@@ -16,26 +15,14 @@ from pathlib import Path
 import pytest
 
 from mjx_tasks.eval import carry
-from perturbations.reference import import_checkout
+from tests.reference_helpers import constructed_table
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _checkout_builder():
-    path = REPO / "tests" / "perturbations" / "test_perturb_reference.py"
-    spec = importlib.util.spec_from_file_location("reference_checkout_builder_route", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
-
-
 def _table(tmp_path: Path, with_text: bool = True) -> Path:
-    ref = _checkout_builder()
-    keep = ("Camera Viewpoints", "Robot Initial States", "Sensor Noise", "Language Instructions")
-    entries = {"libero_spatial": [e for e in ref.ENTRIES["libero_spatial"] if e[1] in keep]}
-    checkout = ref.make_checkout(tmp_path / "LIBERO-plus", entries)
-    return import_checkout(checkout, tmp_path / ("table" if with_text else "table_no_text"), with_text=with_text)
+    return constructed_table(tmp_path / "LIBERO-plus", tmp_path / ("table" if with_text else "table_no_text"),
+                             with_text=with_text)
 
 
 def _lines(path: Path) -> list[dict]:

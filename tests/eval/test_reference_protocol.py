@@ -4,7 +4,6 @@ one batch structure, each world carries its own axis's reference parameters, the
 table the CLI says how to import one."""
 from __future__ import annotations
 
-import importlib.util
 import json
 import sys
 from pathlib import Path
@@ -17,30 +16,17 @@ from mjx_tasks.assets import scene as scene_lib
 from mjx_tasks.assets.tasks import scene_info_from_cache
 from mjx_tasks.eval import reference_run
 from perturbations import cells
-from perturbations.reference import import_checkout, load_table, names, protocol
+from perturbations.reference import load_table, names, protocol
+from tests.reference_helpers import constructed_table
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 import eval as eval_cli  # noqa: E402
 
 
-def _reference_test_module():
-    """The constructed-checkout builder of tests/perturbations/test_perturb_reference.py."""
-    path = ROOT / "tests" / "perturbations" / "test_perturb_reference.py"
-    spec = importlib.util.spec_from_file_location("reference_checkout_builder", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
-
-
 @pytest.fixture(scope="module")
 def table_path(tmp_path_factory):
-    ref = _reference_test_module()
-    keep = ("Camera Viewpoints", "Robot Initial States", "Sensor Noise", "Language Instructions")
-    entries = {"libero_spatial": [e for e in ref.ENTRIES["libero_spatial"] if e[1] in keep]}
-    checkout = ref.make_checkout(tmp_path_factory.mktemp("LIBERO-plus"), entries)
-    return import_checkout(checkout, tmp_path_factory.mktemp("table"))
+    return constructed_table(tmp_path_factory.mktemp("LIBERO-plus"), tmp_path_factory.mktemp("table"))
 
 
 def test_without_a_table_the_cli_says_how_to_import(tmp_path, capsys):
