@@ -530,8 +530,8 @@ def throughput_record(a: argparse.Namespace, cfg, log_path: Path, start_step: in
     def median(key: str) -> float | None:
         v = [r[key] for r in steady if isinstance(r.get(key), (int, float))]
         return float(np.median(v)) if v else None
-    step_s, host_s = median("step_time_s"), median("host_batch_s")
     step_all = [r["step_time_s"] for r in steady if isinstance(r.get("step_time_s"), (int, float))]
+    step_s, host_s = (float(np.median(step_all)) if step_all else None), median("host_batch_s")
     return {"kind": "train_run", "substrate": a.substrate, "scale": cfg.scale, "stage": a.stage,
             "batch": a.batch, "accum": a.accum, "samples_per_s": median("samples_per_s"), "mfu": median("mfu"),
             "tflops": median("tflops"), "step_ms": step_s * 1e3 if step_s is not None else None,
