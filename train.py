@@ -32,6 +32,7 @@ import gc
 import json
 import math
 import os
+import platform
 import shutil
 import sys
 import time
@@ -44,6 +45,7 @@ import numpy as np
 
 from effvla_jax import checkpoint, multihost, optim, policy, scales
 from effvla_jax import train_step as TS
+from effvla_jax import train_data as TD
 from effvla_jax.train_data import ActionNorm, Batcher, obs_meta
 from mjx_tasks.assets import paths
 
@@ -63,6 +65,39 @@ def peak_flops(override: float | None) -> float | None:
 
 def on_gpu() -> bool:
     return jax.devices()[0].platform == "gpu"
+
+
+# The frame table may take this share of one device's memory (the rest is the model's).
+TABLE_MEMORY_SHARE = 0.35
+
+
+def device_table(mode: str, batcher: Batcher, batch_shardings: Any) -> dict | None:
+    """The demo frames as a table on every device (`--data-on-device`), or None for batches sent from the
+    host each step. auto: on for a single process whose table fits TABLE_MEMORY_SHARE of a device's memory
+    (a device that reports none, like the CPU, counts as fitting) and of the host's; on: the same without
+    the memory tests."""
+    if mode == "off":
+        return None
+    if jax.process_count() > 1:
+        if mode == "on":
+            raise SystemExit("train.py: --data-on-device on needs a single process (each process feeds its own rows)")
+        return None
+    need = batcher.row_bytes() * len(batcher.data)
+    stats = jax.local_devices()[0].memory_stats() or {}
+    limit = stats.get("bytes_limit")
+    ram = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")   # the table is built on the host first
+    for where, size in (("the device's", limit), ("the host's", ram)):
+        if mode == "auto" and size and need > TABLE_MEMORY_SHARE * size:
+            say(f"[train] data from the host: the frame table ({need / 1e9:.1f} GB) exceeds "
+                f"{TABLE_MEMORY_SHARE:.0%} of {where} {size / 1e9:.0f} GB")
+            return None
+    t0 = time.perf_counter()
+    host = TD.frame_table(batcher)
+    table = jax.device_put(host, TS.table_shardings(batch_shardings))   # the same keys as a batch
+    jax.block_until_ready(table)
+    say(f"[train] data on the device: {len(batcher.data)} frames, {need / 1e9:.2f} GB, "
+        f"in {time.perf_counter() - t0:.1f} s")
+    return table
 
 
 # ----------------------------------------------------------------------------- args
@@ -108,6 +143,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--action-norm", default="none", choices=["none", "q99"],
                    help="none: train on the env actions (eval sends the output as is); q99: normalise "
                         "dims 0-5 by the corpus' 1st/99th percentiles (eval must unnormalise: meta obs.action_norm)")
+    p.add_argument("--data-on-device", default="auto", choices=["auto", "on", "off"],
+                   help="keep every demo frame on the device and gather batches there (auto: when a single "
+                        "process's table fits; off: prepare and send each batch from the host)")
     p.add_argument("--fsdp", action="store_true", help="shard params / moments over devices (large scales)")
     p.add_argument("--fsdp-min-size", type=int, default=1 << 18, help=argparse.SUPPRESS)  # tests: shard small leaves
     p.add_argument("--scan-layers", action="store_true", help="LM layers as one lax.scan (faster compile at l/l/l)")
@@ -362,7 +400,7 @@ def train(a: argparse.Namespace) -> dict:
     mesh = TS.make_mesh()                        # every process's devices
     rows = multihost.local_rows(TS.batch_sharding(mesh), a.batch)
     batcher = Batcher(data, cfg, norm, a.batch, a.seed, rows=rows)   # this process's rows of each global batch
-    b0 = batcher.get(start_step)
+    b0 = batcher.make(start_step)
     opt_state = optim.init(params, mask)
     if a.resume:
         opt_state = checkpoint.load_extra(last, "opt_state", opt_state)
@@ -370,12 +408,20 @@ def train(a: argparse.Namespace) -> dict:
     params = jax.device_put(params, shard[0])
     opt_state = jax.device_put(opt_state, shard[1])
 
-    def put(batch: dict) -> dict:
-        return TS.put_batch(batch, shard[2], a.batch)
+    table = device_table(a.data_on_device, batcher, shard[2])
+    if table is None:
+        def feed(step: int) -> tuple:
+            return (TS.put_batch(batcher.get(step), shard[2], a.batch),)
+    else:
+        idx_sharding = jax.tree.leaves(shard[2])[0]
+
+        def feed(step: int) -> tuple:
+            idx = TD.batch_frames(len(data), a.batch, step, a.seed).astype(np.int32)
+            return table, jax.device_put(idx, idx_sharding)
 
     # One compiled step for the whole run: the schedule's length is an argument (fixed after calibration).
     opt_cfg = TS.replace_total_steps(opt_cfg, total)
-    step_fn = TS.make_train_step(cfg, opt_cfg, mask, a.accum, aug, a.seed, shard)
+    step_fn = TS.make_train_step(cfg, opt_cfg, mask, a.accum, aug, a.seed, shard, from_table=table is not None)
     n_params = policy.count_params(params)
     n_train = sum(policy.count_params(params[k]) for k in params if mask[k])
     flops = flops_per_step(cfg, opt_cfg, mask, aug, a, params, opt_state, b0)
@@ -394,7 +440,8 @@ def train(a: argparse.Namespace) -> dict:
                                                       "demo_episodes", "demo_image_every", "demo_resolution",
                                                       "demo_max_steps", "demo_keep_failed", "union_scenes")},
                  "obs": obs_meta(cfg, norm, data.cameras[:cfg.num_images], data.image_size),
-                 "demo_counts": data.counts, "warmup_steps": opt_cfg.warmup_steps, "command": a.command}
+                 "demo_counts": data.counts, "warmup_steps": opt_cfg.warmup_steps, "command": a.command,
+                 "data_on_device": table is not None}
     if backbone:
         meta_base["backbone"] = backbone
     procs = f" in {jax.process_count()} processes" if jax.process_count() > 1 else ""
@@ -426,8 +473,19 @@ def train(a: argparse.Namespace) -> dict:
     first_step_s = 0.0
     logf = open(out / "log.jsonl", "a") if primary else open(os.devnull, "w")
     step, t_last, n_last, last_m = start_step, time.perf_counter(), 0, {}
-    host_s = 0.0   # time in batcher.get since the last log line: near step_time_s means the host sets the pace
-    batch = b0
+    # Host time per step since the last log line, in preparing + sending the batch (host_s) and in the
+    # jitted call's dispatch (dispatch_s): near step_time_s, the host sets the pace, not the device.
+    host_s = dispatch_s = 0.0
+
+    def update(params, opt_state, step: int):
+        nonlocal host_s, dispatch_s
+        t0 = time.perf_counter()
+        args = feed(step)
+        t1 = time.perf_counter()
+        out = step_fn(params, opt_state, *args, jnp.int32(step), jnp.int32(opt_cfg.total_steps))
+        host_s += t1 - t0
+        dispatch_s += time.perf_counter() - t1
+        return out
     try:
         while step < total:
             over_budget, pause_now = clock_stops(deadline, pause_at)
@@ -440,14 +498,9 @@ def train(a: argparse.Namespace) -> dict:
                 say(f"\n[train] --session-minutes {a.session_minutes}: checkpoint at step {step}; "
                     f"continue with --resume")
                 return {"paused_at": step, "total_steps": total}
-            params, opt_state, m = step_fn(params, opt_state, put(batch), jnp.int32(step),
-                                           jnp.int32(opt_cfg.total_steps))
+            params, opt_state, m = update(params, opt_state, step)   # async: the host goes on at once
             step += 1
             n_last += 1
-            if step < total:
-                t_host = time.perf_counter()
-                batch = batcher.get(step)                # host work overlaps the device step
-                host_s += time.perf_counter() - t_host
             if step == start_step + 1:
                 jax.block_until_ready(params)
                 first_step_s = time.perf_counter() - t_start          # mostly compilation
@@ -457,10 +510,9 @@ def train(a: argparse.Namespace) -> dict:
                 jax.block_until_ready(params)
                 t0 = time.perf_counter()
                 for _ in range(2):
-                    params, opt_state, m = step_fn(params, opt_state, put(batch), jnp.int32(step),
-                                           jnp.int32(opt_cfg.total_steps))
+                    params, opt_state, m = update(params, opt_state, step)
                     step += 1
-                    batch = batcher.get(step)
+                    n_last += 1
                 jax.block_until_ready(params)
                 dt = (time.perf_counter() - t0) / 2
                 left = deadline - time.perf_counter() - recompiles * first_step_s   # a resumed process compiles again
@@ -481,6 +533,7 @@ def train(a: argparse.Namespace) -> dict:
                 now = time.perf_counter()
                 dt = (now - t_last) / max(n_last, 1)
                 rec = {"step": step, **mv, "step_time_s": dt, "host_batch_s": host_s / max(n_last, 1),
+                       "dispatch_s": dispatch_s / max(n_last, 1),
                        "samples_per_s": a.batch / dt,
                        "elapsed_s": now - t_start, "tflops": flops / dt / 1e12 if flops else None,
                        "mfu": flops / dt / peak if flops and peak else None}
@@ -491,7 +544,7 @@ def train(a: argparse.Namespace) -> dict:
                         if isinstance(v, float) and math.isfinite(v):
                             rr.log(f"train/{k}", rr.Scalars(v))
                 last_m = rec
-                t_last, n_last, host_s = now, 0, 0.0
+                t_last, n_last, host_s, dispatch_s = now, 0, 0.0, 0.0
                 if not np.isfinite(mv["loss"]):
                     raise FloatingPointError(f"loss is {mv['loss']} at step {step}")
             if bar:                                   # no loss shown until the first logged step
@@ -531,11 +584,14 @@ def throughput_record(a: argparse.Namespace, cfg, log_path: Path, start_step: in
         v = [r[key] for r in steady if isinstance(r.get(key), (int, float))]
         return float(np.median(v)) if v else None
     step_all = [r["step_time_s"] for r in steady if isinstance(r.get("step_time_s"), (int, float))]
-    step_s, host_s = (float(np.median(step_all)) if step_all else None), median("host_batch_s")
+    step_s, host_s, disp_s = (float(np.median(step_all)) if step_all else None), median("host_batch_s"), \
+        median("dispatch_s")
     return {"kind": "train_run", "substrate": a.substrate, "scale": cfg.scale, "stage": a.stage,
             "batch": a.batch, "accum": a.accum, "samples_per_s": median("samples_per_s"), "mfu": median("mfu"),
             "tflops": median("tflops"), "step_ms": step_s * 1e3 if step_s is not None else None,
             "host_batch_ms": host_s * 1e3 if host_s is not None else None,
+            "dispatch_ms": disp_s * 1e3 if disp_s is not None else None,
+            "data_on_device": meta.get("data_on_device"), "host_kernel": platform.release(),
             # the spread over the run: a steady device gives a narrow one
             "step_ms_p10_p90": [float(np.percentile(step_all, q)) * 1e3 for q in (10, 90)] if step_all else None,
             "steps": meta["step"], "train_minutes": meta["train_minutes"],

@@ -8,23 +8,45 @@
 # running job), unpacks the scene packs, checks that every part's scenes are there (`carry check`: one line
 # naming the pack to carry if not), and runs `bench/train_session.sh PART...` in its own process session,
 # so it outlives the call; `poll` waits up to POLL_S (540) seconds for it, prints the log's tail and copies
-# the records to $OUT each time, so a machine lost mid-chain still leaves what finished.
+# the records to $OUT each time, so a machine lost mid-chain still leaves what finished: the record files
+# (policy_success / train / eval_grid .jsonl) and chain.log as they are, everything else (train logs, eval
+# summaries, axis tables, the GPU monitor) in results.tar.gz, since at most 8 files come back per call.
+# While the chain runs, gpu_monitor.csv gets a line every MONITOR_S (10) seconds: utilisation, memory,
+# SM clock, power, temperature, throttle reasons and the host's load average (host.txt: kernel, cores), to
+# tell a device-bound training from a host-bound one after the fact.
 # The environment of `start` (DATA, SESSION_MINUTES, EVAL_TIME_BUDGET, ...) goes to train_session.sh;
 # EFFVLA_COMMIT names the commit that travelled (default with TREE: the COMMIT file bench/stage_tree.sh wrote
 # beside it). Before the chain starts, a preflight imports what every part needs and loads the tokenizer, so a
 # missing piece ends `start` in one line instead of failing minutes later inside train.py.
 set -uo pipefail
-R=/tmp/results
+R=${WINDOW_RESULTS:-/tmp/results}
+PID=${WINDOW_PID:-/tmp/chain.pid}
 POLL_S=${POLL_S:-540}
+running() { kill -0 "$(cat "$PID" 2>/dev/null)" 2>/dev/null; }
 poll() {
   for _ in $(seq $((POLL_S / 10))); do
-    kill -0 "$(cat /tmp/chain.pid 2>/dev/null)" 2>/dev/null || break
+    running || break
     sleep 10
   done
-  tail -c 6000 "$R/chain.log"
-  kill -0 "$(cat /tmp/chain.pid 2>/dev/null)" 2>/dev/null && echo "=== chain running" || echo "=== chain done"
-  [ -n "${OUT:-}" ] && cp "$R"/*.jsonl "$R"/*.json "$R"/*.csv "$R/chain.log" "$OUT/" 2>/dev/null
+  tail -c 6000 "$R/chain.log" 2>/dev/null
+  running && echo "=== chain running" || echo "=== chain done"
+  if [ -n "${OUT:-}" ]; then
+    local f
+    for f in chain.log policy_success.jsonl train.jsonl eval_grid.jsonl; do
+      [ -f "$R/$f" ] && cp "$R/$f" "$OUT/"
+    done
+    tar -czf "$OUT/results.tar.gz" -C "$R" .
+  fi
   ls -la "$R"
+}
+# One line per MONITOR_S seconds while the chain runs (started with it, in its own process session).
+monitor() {
+  echo "# time, load1, load5, utilization.gpu %, utilization.memory %, memory.used MiB, clocks.sm MHz, power.draw W, temperature.gpu C, clocks_throttle_reasons.active"
+  while running; do
+    read -r l1 l5 _ < /proc/loadavg
+    echo "$(date +%T), $l1, $l5, $(nvidia-smi --query-gpu=utilization.gpu,utilization.memory,memory.used,clocks.sm,power.draw,temperature.gpu,clocks_throttle_reasons.active --format=csv,noheader,nounits 2>/dev/null | head -1)"
+    sleep "${MONITOR_S:-10}"
+  done
 }
 # `carry check` for the scenes the parts read (eval:/plus: parts, expert:SUITE data, demos:SUITE), each once.
 check_scenes() {
@@ -76,9 +98,12 @@ case "${1:-}" in
     check_scenes "$@" || { echo "train_window: preflight failed (above); nothing started" >&2; exit 1; }
     echo "preflight ok: commit ${EFFVLA_COMMIT:-(working tree)}"
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null
-    setsid nohup bash -c 'echo $$ > /tmp/chain.pid; bash bench/train_session.sh "$@"; echo "=== chain exit $?"' \
-      chain "$@" > "$R/chain.log" 2>&1 < /dev/null &
+    { uname -r; nproc; cat /proc/loadavg; } > "$R/host.txt" 2>/dev/null
+    setsid nohup bash -c 'echo $$ > "$0"; bash bench/train_session.sh "$@"; echo "=== chain exit $?"' \
+      "$PID" "$@" > "$R/chain.log" 2>&1 < /dev/null &
     sleep 5
+    export -f monitor running; export PID
+    setsid nohup bash -c monitor > "$R/gpu_monitor.csv" 2>/dev/null < /dev/null &
     poll ;;
   poll) poll ;;
   *) echo "usage: bash bench/train_window.sh start PART... | poll" >&2; exit 2 ;;

@@ -16,6 +16,7 @@ resumed run sees exactly the data the uninterrupted one would have.
 
 from __future__ import annotations
 
+import functools
 import threading
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -24,7 +25,8 @@ import numpy as np
 
 from effvla_jax import fast_tokenizer, policy, prompt
 
-__all__ = ["ActionNorm", "encode_instructions", "batch_frames", "Batcher", "obs_meta", "fast_ids_host"]
+__all__ = ["ActionNorm", "encode_instructions", "batch_frames", "Batcher", "frame_table", "obs_meta",
+           "fast_ids_host"]
 
 
 
@@ -130,9 +132,17 @@ def batch_frames(n: int, batch: int, step: int, seed: int) -> np.ndarray:
     out = []
     while len(out) < batch:
         e, off = divmod(start + len(out), n)
-        perm = np.random.default_rng([seed, e]).permutation(n)
+        perm = _epoch_permutation(n, seed, e)
         out.extend(perm[off:off + batch - len(out)].tolist())
     return np.asarray(out, np.int64)
+
+
+@functools.lru_cache(maxsize=4)
+def _epoch_permutation(n: int, seed: int, epoch: int) -> np.ndarray:
+    # drawn once per epoch, not once per step (a permutation of 64k frames is ~1 ms of host time)
+    perm = np.random.default_rng([seed, epoch]).permutation(n)
+    perm.flags.writeable = False
+    return perm
 
 
 class Batcher:
@@ -149,7 +159,10 @@ class Batcher:
         self._thread: threading.Thread | None = None
 
     def make(self, step: int) -> dict[str, np.ndarray]:
-        idx = batch_frames(len(self.data), self.batch, step, self.seed)[self.rows]
+        return self.fields(batch_frames(len(self.data), self.batch, step, self.seed)[self.rows])
+
+    def fields(self, idx: np.ndarray) -> dict[str, np.ndarray]:
+        """The batch of these frames (the rows of `make`'s batch are `fields` of its frame indices)."""
         s = self.data.get(idx, self.cfg.chunk)
         n_img = self.cfg.num_images
         if s["images"].shape[1] < n_img:
@@ -163,6 +176,11 @@ class Batcher:
         if self.cfg.substrate == "fast":
             b["fast_tokens"], b["fast_mask"] = fast_ids_host(self.cfg, b["actions"])
         return b
+
+    def row_bytes(self) -> int:
+        """Bytes of one frame's batch fields (what `frame_table` holds per frame)."""
+        b = self.fields(np.zeros(1, np.int64))
+        return int(sum(x.nbytes for x in b.values()))
 
     def get(self, step: int) -> dict[str, np.ndarray]:
         """Batch `step`; starts preparing the next ones in the background."""
@@ -185,3 +203,18 @@ class Batcher:
                 for k in [k for k in self._cache if k < start]:
                     del self._cache[k]
                 self._cache[s] = b
+
+
+def frame_table(batcher: Batcher, rows_per_slice: int = 4096) -> dict[str, np.ndarray]:
+    """Every frame's batch fields, [n_frames, ...] per key, so that batch `step` is the table's rows
+    `batch_frames(n, batch, step, seed)`: a training loop that keeps this table on the device gathers its
+    batches there instead of preparing and copying each one on the host. Filled slice by slice into
+    preallocated arrays (peak host memory: the table plus one slice)."""
+    n = len(batcher.data)
+    first = batcher.fields(np.arange(min(rows_per_slice, n), dtype=np.int64))
+    table = {k: np.empty((n,) + v.shape[1:], v.dtype) for k, v in first.items()}
+    for lo in range(0, n, rows_per_slice):
+        part = first if lo == 0 else batcher.fields(np.arange(lo, min(lo + rows_per_slice, n), dtype=np.int64))
+        for k, v in part.items():
+            table[k][lo:lo + len(v)] = v
+    return table

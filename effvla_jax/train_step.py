@@ -175,8 +175,12 @@ def make_loss_fn(cfg: policy.PolicyConfig, aug: AugmentConfig) -> Callable:
 
 def make_train_step(cfg: policy.PolicyConfig, opt_cfg: optim.AdamWConfig, mask: dict[str, bool],
                     accum: int = 1, aug: AugmentConfig = AugmentConfig(), seed: int = 0,
-                    shard: tuple[Any, Any, Any] | None = None, donate: bool = True) -> Callable:
-    """jit(params, opt_state, batch, step, total_steps) -> (params, opt_state, metrics).
+                    shard: tuple[Any, Any, Any] | None = None, donate: bool = True,
+                    from_table: bool = False) -> Callable:
+    """jit(params, opt_state, batch, step, total_steps) -> (params, opt_state, metrics); with
+    `from_table`, jit(params, opt_state, table, idx, step, total_steps): the batch is gathered on the
+    device as rows `idx` [B] of `table` (train_data.frame_table, replicated on every device), so the host
+    sends B indices per step instead of the batch.
 
     batch leaves have leading size accum * micro; `step` (int32) picks the RNG stream; `total_steps`
     (int32) is the LR schedule's length, an argument rather than opt_cfg's constant so that fixing it
@@ -222,11 +226,24 @@ def make_train_step(cfg: policy.PolicyConfig, opt_cfg: optim.AdamWConfig, mask: 
         new_p, new_s, om = optim.update(opt_cfg, full_g, opt_state, params, mask, decay, total_steps)
         return new_p, new_s, {**m, **om}
 
+    def run_from_table(params, opt_state, table, idx, step, total_steps):
+        batch = jax.tree.map(lambda x: jnp.take(x, idx, axis=0), table)
+        return run(params, opt_state, batch, step, total_steps)
+
     kw: dict[str, Any] = {}
     if shard is not None:
         p_sh, o_sh, b_sh = shard
-        kw = dict(in_shardings=(p_sh, o_sh, b_sh, None, None), out_shardings=(p_sh, o_sh, None))
-    return jax.jit(run, donate_argnums=(0, 1) if donate else (), **kw)
+        data_sh: tuple[Any, ...] = (b_sh,)
+        if from_table:
+            data_sh = table_shardings(b_sh), jax.tree.leaves(b_sh)[0]
+        kw = dict(in_shardings=(p_sh, o_sh, *data_sh, None, None), out_shardings=(p_sh, o_sh, None))
+    return jax.jit(run_from_table if from_table else run, donate_argnums=(0, 1) if donate else (), **kw)
+
+
+def table_shardings(batch_shardings: Any) -> Any:
+    """A frame table's shardings for a batch's: the whole table on every device (rows are gathered by
+    each device's slice of the indices)."""
+    return jax.tree.map(lambda s: NamedSharding(s.mesh, P()), batch_shardings)
 
 
 def step_flops(train_step: Callable, *args: Any) -> float | None:

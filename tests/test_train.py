@@ -245,3 +245,54 @@ def test_step_compiles_once_for_any_schedule_length():
     short = dataclasses.replace(oc, total_steps=3)
     assert lrs[2] == pytest.approx(float(optim.learning_rate(short, 2))) and lrs[3] == 0.0
     assert lrs[1] == pytest.approx(float(optim.learning_rate(oc, 1)))
+
+
+def test_data_on_device_equals_batches_from_the_host(demo_dir, tmp_path):
+    """--data-on-device gathers each batch from the frame table inside the step: same data, same run."""
+    on = _run(demo_dir, tmp_path / "on", "--data-on-device", "on")
+    off = _run(demo_dir, tmp_path / "off", "--data-on-device", "off")
+    assert on["step"] == off["step"] == 4
+    pa, _, ma = checkpoint.load(tmp_path / "on" / "final")
+    pb, _, mb = checkpoint.load(tmp_path / "off" / "final")
+    assert ma["data_on_device"] is True and mb["data_on_device"] is False
+    for x, y in zip(jax.tree.leaves(pa), jax.tree.leaves(pb)):
+        np.testing.assert_allclose(np.asarray(x, np.float32), np.asarray(y, np.float32), rtol=1e-5, atol=1e-6)
+    la = [json.loads(x) for x in (tmp_path / "on" / "log.jsonl").read_text().splitlines()]
+    lb = [json.loads(x) for x in (tmp_path / "off" / "log.jsonl").read_text().splitlines()]
+    np.testing.assert_allclose([r["loss"] for r in la], [r["loss"] for r in lb], rtol=1e-5)
+    assert all(0 <= r["dispatch_s"] <= r["step_time_s"] for r in la + lb)
+
+
+def test_frame_table_rows_are_the_batches(demo_dir):
+    from mjx_tasks.assets.demo_format import DemoSet
+    data = DemoSet([demo_dir])
+    cfg = scales.make_config("effvla", "tiny")
+    batcher = TD.Batcher(data, cfg, TD.ActionNorm(), 4, seed=5, prefetch=0)
+    table = TD.frame_table(batcher, rows_per_slice=7)            # slices that do not divide the frame count
+    assert all(len(v) == len(data) for v in table.values())
+    assert batcher.row_bytes() * len(data) == sum(v.nbytes for v in table.values())
+    for step in (0, 3, 11):
+        b = batcher.make(step)
+        idx = TD.batch_frames(len(data), 4, step, 5)
+        assert sorted(b) == sorted(table)
+        for k in b:
+            assert np.array_equal(table[k][idx], b[k]), k
+
+
+def test_data_on_device_auto_falls_back_when_the_table_does_not_fit(demo_dir, monkeypatch, capsys):
+    from mjx_tasks.assets.demo_format import DemoSet
+    cfg = scales.make_config("effvla", "tiny")
+    batcher = TD.Batcher(DemoSet([demo_dir]), cfg, TD.ActionNorm(), 4, seed=0, prefetch=0)
+    mesh = TS.make_mesh()
+    sh = jax.tree.map(lambda _: TS.batch_sharding(mesh), batcher.make(0))
+
+    class Small:
+        def memory_stats(self):
+            return {"bytes_limit": 1000}
+
+    assert train.device_table("off", batcher, sh) is None
+    monkeypatch.setattr(train.jax, "local_devices", lambda: [Small()])
+    assert train.device_table("auto", batcher, sh) is None
+    assert "data from the host" in capsys.readouterr().err
+    table = train.device_table("on", batcher, sh)                  # `on` skips the memory test
+    assert int(table["actions"].shape[0]) == len(batcher.data)
