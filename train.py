@@ -823,6 +823,7 @@ def record_success(argv: list[str]) -> dict:
            "success_rate": summ["success_rate"], "se": summ.get("se"),
            "train_minutes": meta.get("train_minutes"), "train_steps": meta.get("step"),
            "batch": meta.get("train", {}).get("batch"), "data": meta.get("train", {}).get("data"),
+           "seed": meta.get("train", {}).get("seed"), "backbone": meta.get("backbone"),
            "device": jax.devices()[0].device_kind, "ckpt": str(a.ckpt), "eval_run": summ.get("run_dir"),
            "date": time.strftime("%Y-%m-%d"), "git_commit": paths.git_commit(),
            "command": summ.get("command"), "train_command": meta.get("command")}

@@ -202,3 +202,47 @@ def test_readme_block_shows_the_comparison_data_rows_only(tmp_path: Path):
 
 def test_readme_block_is_what_the_records_give():
     assert (make_results.README_PATH.read_text() == make_results.render_readme()), "run python bench/make_results.py"
+
+
+# ----------------------------------------------------------------------------- the paper's contrasts
+
+def test_contrasts_read_each_pair_on_the_grids_both_have(tmp_path: Path):
+    from effvla_jax import policy
+
+    assert make_results.contrasts.VLM_INIT == policy.VLM_INIT
+    data = make_results.COMPARISON_DATA
+    bb = {"backbone": "runs/oft_libero_90/final"}
+    write(tmp_path / "policy_success.jsonl", [
+        # effvla - oft_tf (paper +7.1): ours +10 on plus:libero_spatial, the only grid both have -> holds
+        ok("effvla", "plus:libero_spatial", 0.60, 2450, data=data, train_steps=100, **bb),
+        ok("effvla", "plus:libero_object", 0.10, 2450, data=data, train_steps=100, **bb),
+        ok("effvla", "libero_spatial", 0.9, 500, data=data, train_steps=100, **bb),
+        ok("oft_tf", "plus:libero_spatial", 0.50, 2450, data=data, train_steps=100),
+        # effvla - oft (paper +0.8, within its noise): no common grid -> the unperturbed suite, -1 point
+        ok("oft", "libero_spatial", 0.91, 500, data=data, train_steps=90),
+        # pi0 - oft_tf (paper +4.7): ours -10 -> reversed
+        ok("pi0", "plus:libero_spatial", 0.40, 2450, data=data, train_steps=100),
+        # effvla_r4 - effvla (paper -0.2): ours on plus:libero_spatial, far beyond 2 SE
+        ok("effvla_r4", "plus:libero_spatial", 0.80, 2450, data=data, train_steps=100),
+        ok("oft_tf_r4", "plus:libero_spatial", 0.9, 2450, data="expert:libero_spatial"),   # other data: ignored
+    ])
+    lines = section(make_results.render(tmp_path), "The paper's contrasts at `sim`")
+    r = row(lines, "effvla - oft_tf")
+    assert r[2:] == ["+7.1", "+10.0 ± 1.4", "plus:libero_spatial", "100 / 100", "holds"]
+    r = row(lines, "effvla - oft")
+    assert r[3:5] == ["-1.0 ± 1.9", "libero_spatial"]
+    assert r[6] == "both within noise; unequal steps"
+    assert row(lines, "pi0 - oft_tf")[6] == "reversed"
+    assert row(lines, "effvla_r4 - effvla")[6] == ("ours differ; the paper's within its noise; "
+                                                   "VLM-init from an untrained LM")
+    assert row(lines, "oft_tf_r4 - oft_tf")[3:] == ["-", "-", "-", "not measured yet"]
+    assert row(lines, "effvla - fast")[6] == "not measured yet"
+
+
+def test_contrast_reading_thresholds():
+    c = make_results.contrasts
+    assert c.reading(7.1, (3.0, 1.4, ["s"])) == "holds"           # 3.0 >= 2 x 1.4
+    assert c.reading(7.1, (2.7, 1.4, ["s"])) == "not seen (ours within 2 SE)"
+    assert c.reading(-7.1, (3.0, 1.4, ["s"])) == "reversed"
+    assert c.reading(3.9, (3.0, 1.4, ["s"])) == "ours differ; the paper's within its noise"   # 3.9 < 2 sqrt2 1.4
+    assert c.reading(None, None) == "not measured yet"
