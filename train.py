@@ -5,6 +5,7 @@
         --batch 64 --steps 20000 [--minutes 10] [--init CKPT] [--resume]
     python train.py bench --substrate effvla --scale sim --batches 64,128 --record bench/results/train.jsonl
     python train.py record-success --ckpt RUN/final --summary EVAL.json --suite S   # policy_success.jsonl
+    python train.py cast-ckpt --ckpt RUN/final --out BACKBONE [--dtype bfloat16]   # half-size copy (--backbone)
 
 Stage A trains the action head (+ projector) with V and L frozen (optimiser masks); stage B trains
 everything. Losses come from effvla_jax.policy.loss (L1, flow matching, FAST next-token). Masters are
@@ -504,7 +505,7 @@ def train(a: argparse.Namespace) -> dict:
             if step == start_step + 1:
                 jax.block_until_ready(params)
                 first_step_s = time.perf_counter() - t_start          # mostly compilation
-            if calib_at is not None and step == calib_at:
+            if calib_at is not None and step == calib_at and step + 2 < total:   # (a shorter run needs none)
                 # Steps so far ran inside warm-up, whose LR does not depend on total_steps, so fixing
                 # the total now equals having run with it from the start.
                 jax.block_until_ready(params)
@@ -834,6 +835,23 @@ def record_success(argv: list[str]) -> dict:
     return rec
 
 
+def cast_ckpt(argv: list[str]) -> Path:
+    """A checkpoint's params in another dtype (bfloat16: half the bytes, to carry a trained backbone)."""
+    p = argparse.ArgumentParser(prog="train.py cast-ckpt")
+    p.add_argument("--ckpt", required=True, help="checkpoint directory or run directory (its final/)")
+    p.add_argument("--out", required=True, help="the new checkpoint directory")
+    p.add_argument("--dtype", default="bfloat16", choices=["bfloat16", "float32"])
+    a = p.parse_args(argv)
+    try:
+        src = checkpoint.resolve(a.ckpt)
+        out = checkpoint.cast(src, a.out, a.dtype)
+    except (OSError, ValueError) as e:
+        raise SystemExit(f"train.py cast-ckpt: {e}") from None
+    mb = sum(f.stat().st_size for f in out.iterdir()) / 2**20
+    print(f"[cast-ckpt] {src} -> {out} ({a.dtype}, {mb:.1f} MiB)", file=sys.stderr)
+    return out
+
+
 def main(argv: list[str] | None = None) -> Any:
     argv = sys.argv[1:] if argv is None else argv
     from mjx_tasks.assets.paths import enable_jax_cache
@@ -846,6 +864,8 @@ def main(argv: list[str] | None = None) -> Any:
         return bench(argv[1:])
     if argv and argv[0] == "record-success":
         return record_success(argv[1:])
+    if argv and argv[0] == "cast-ckpt":
+        return cast_ckpt(argv[1:])
     return train(parse_args(argv))
 
 

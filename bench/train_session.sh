@@ -7,6 +7,7 @@
 #   bash bench/train_session.sh train:effvla:resume        #   SESSION_MINUTES (8.5; empty: one invocation)
 #   bash bench/train_session.sh eval:effvla:libero_spatial # 500 episodes of RUN/final, policy_success.jsonl
 #   bash bench/train_session.sh plus:effvla:libero_spatial # the LIBERO-Plus grid of RUN/final (needs the --axes all pack)
+#   bash bench/train_session.sh backbone:oft:libero_goal   # a backbone for --backbone, in bf16 parts to fetch
 #   bash bench/train_session.sh bench:sim      (also bench:sim:vocab, :others, bench:lll, bench:lll:big, bench:lll:A)
 #   bash bench/train_session.sh trace:sim      # the device time of a sim training step, EffVLA vs OFT
 #   bash bench/train_session.sh bench:sim:pair # two sim trainings on one GPU at once, against each alone
@@ -85,6 +86,20 @@ for part in "$@"; do
       python train.py demos --suites "$suite" ${tasks:+--tasks "$tasks"} --episodes "${DEMO_EPISODES:-50}" \
         --image-every 2 --out "$WORK/demos/$name" --quiet ${DEMO_FLAGS:-} || exit 1
       du -sh "$WORK/demos/$name" ;;
+    # backbone:SUBSTRATE:SUITE[,SUITE]: a policy trained on other suites' expert demos (BACKBONE_DATA overrides),
+    # whose vision, projector and LM a later train:* can start from (TRAIN_FLAGS="--backbone $WORK/backbone";
+    # VLM-init heads then copy its last LM layers: issue 24's VLM-init that means something). TRAIN_MINUTES cap,
+    # BACKBONE_FLAGS (e.g. --steps 18700); then cast to bf16 into $WORK/backbone and split into 15 MiB parts in
+    # $WORK/backbone_parts, which `bash bench/train_window.sh fetch` brings back a call's worth at a time.
+    backbone:*)
+      spec=${part#backbone:}; s=${spec%%:*}; suites=${spec#*:}; run="$WORK/runs/backbone_${s}_${SCALE}"
+      data=${BACKBONE_DATA:-$(echo "$suites" | tr ',' '\n' | sed 's/^/expert:/' | paste -sd, -)}
+      python train.py --substrate "$s" --scale "$SCALE" --stage B --data "$data" --out "$run" \
+        --batch "$BATCH" --lr "$LR" --minutes "$TRAIN_MINUTES" --ckpt-every 2000 --quiet \
+        --record "$RESULTS/train.jsonl" ${BACKBONE_FLAGS:-} || exit 1
+      cp "$run/log.jsonl" "$RESULTS/train_log_backbone_${s}_${SCALE}.jsonl"
+      python train.py cast-ckpt --ckpt "$run/final" --out "$WORK/backbone" || exit 1
+      bash bench/parts.sh split "$WORK/backbone" "$WORK/backbone_parts" 15 || exit 1 ;;
     # TRAIN_MINUTES budget (compilation included); with SESSION_MINUTES it pauses there and :resume goes on.
     train:*:resume)
       s=${part#train:}; s=${s%:resume}; run="$WORK/runs/${s}_${SCALE}"

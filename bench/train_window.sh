@@ -3,6 +3,10 @@
 #   call 1-2: the payload parts of ../shared/device/README.md (staged in /tmp/payload)
 #   call 3:   bash bench/train_window.sh start PART...   (carry .device/3 and .carry; returns after POLL_S)
 #   then:     bash bench/train_window.sh poll            (again within the machine's idle release, until "chain done")
+#   and:      bash bench/train_window.sh fetch [DIR]     (the next files of DIR, default the backbone: part's parts,
+#                                                         at most 8 files / 60 MiB per call; again until "all fetched")
+# BACKBONE_PARTS=DIR (parts carried in, e.g. /tmp/carry/backbone) makes `start` join them into
+# /tmp/effvla_train/backbone first, for TRAIN_FLAGS="--backbone /tmp/effvla_train/backbone".
 # Packs staged by earlier calls in /tmp/carry are unpacked too, so a lean call 3 need not carry them.
 # `start` installs the payload, copies the tree to /tmp/repo (later calls re-sync the working tree under a
 # running job), unpacks the scene packs, checks that every part's scenes are there (`carry check`: one line
@@ -48,6 +52,24 @@ monitor() {
     sleep "${MONITOR_S:-10}"
   done
 }
+# The next not yet fetched files of DIR into $OUT: at most 8 files and 60 MiB per call (the limits on what
+# comes back); DIR/.fetched remembers what went.
+fetch() {
+  local dir=${1:-/tmp/effvla_train/backbone_parts} n=0 bytes=0 f size left=0
+  [ -d "$dir" ] || { echo "fetch: $dir: no such directory" >&2; return 1; }
+  [ -n "${OUT:-}" ] || { echo "fetch: OUT is not set" >&2; return 1; }
+  touch "$dir/.fetched"
+  for f in $(ls "$dir" | sort); do
+    grep -qxF "$f" "$dir/.fetched" && continue
+    size=$(stat -c %s "$dir/$f")
+    if [ $n -lt 8 ] && [ $((bytes + size)) -le $((60 * 1024 * 1024)) ]; then
+      cp "$dir/$f" "$OUT/" && echo "$f" >> "$dir/.fetched" && n=$((n + 1)) && bytes=$((bytes + size))
+    else
+      left=$((left + 1))
+    fi
+  done
+  echo "fetch: $n file(s), $((bytes / 1024 / 1024)) MiB from $dir; $( [ $left -eq 0 ] && echo "all fetched" || echo "$left left: fetch again")"
+}
 # `carry check` for the scenes the parts read (eval:/plus: parts, expert:SUITE data, demos:SUITE), each once.
 check_scenes() {
   local part suite union specs=() seen=" "
@@ -56,6 +78,8 @@ check_scenes() {
       eval:*) specs+=("${part##*:}|${EVAL_FLAGS:-}|") ;;
       plus:*) specs+=("${part##*:}|${EVAL_FLAGS:-}|${PLUS_AXES:-all}") ;;
       demos:*) suite=${part#demos:}; specs+=("${suite%%:*}|${DEMO_FLAGS:-}|") ;;
+      backbone:*) [ -n "${BACKBONE_DATA:-}" ] || for suite in $(echo "${part#backbone:*:}" | tr ',' ' '); do
+          specs+=("$suite|${BACKBONE_FLAGS:-}|"); done ;;
     esac
   done
   local data=${DATA:-}
@@ -96,6 +120,9 @@ case "${1:-}" in
     # The packs, then what each part reads: a bundle missing here would stop the chain minutes in.
     bash bench/gpu_session.sh unpack > "$R/unpack.log" 2>&1 || { cat "$R/unpack.log"; exit 1; }
     check_scenes "$@" || { echo "train_window: preflight failed (above); nothing started" >&2; exit 1; }
+    if [ -n "${BACKBONE_PARTS:-}" ]; then
+      bash bench/parts.sh join "$BACKBONE_PARTS" /tmp/effvla_train/backbone || exit 1
+    fi
     echo "preflight ok: commit ${EFFVLA_COMMIT:-(working tree)}"
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null
     { uname -r; nproc; cat /proc/loadavg; } > "$R/host.txt" 2>/dev/null
@@ -106,5 +133,6 @@ case "${1:-}" in
     setsid nohup bash -c monitor > "$R/gpu_monitor.csv" 2>/dev/null < /dev/null &
     poll ;;
   poll) poll ;;
-  *) echo "usage: bash bench/train_window.sh start PART... | poll" >&2; exit 2 ;;
+  fetch) shift; fetch "$@" ;;
+  *) echo "usage: bash bench/train_window.sh start PART... | poll | fetch [DIR]" >&2; exit 2 ;;
 esac

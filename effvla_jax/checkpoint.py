@@ -226,3 +226,14 @@ def load_extra(path: str | os.PathLike, name: str, like: Any) -> Any:
     ref = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype
                                                       if not hasattr(x, "dtype") else x.dtype), like)
     return _fill(f, weights.load_safetensors(f), ref)
+
+
+def cast(src: str | os.PathLike, dst: str | os.PathLike, dtype: str = "bfloat16") -> Path:
+    """A copy of checkpoint `src` with its params stored in `dtype` (the config's param_dtype follows, the
+    meta gains 'cast_from'): half the bytes of fp32 in bfloat16, for moving a trained backbone between
+    machines (train.py --backbone casts it back to the new policy's param dtype)."""
+    params, cfg, meta = load(src)
+    target = np.dtype(policy.as_dtype(dtype))
+    out = jax.tree.map(lambda x: np.asarray(x).astype(target), params)
+    meta = {**meta, "cast_from": {"path": str(Path(src).absolute()), "param_dtype": cfg.param_dtype}}
+    return save(dst, out, dataclasses.replace(cfg, param_dtype=dtype), meta)

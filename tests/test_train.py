@@ -296,3 +296,10 @@ def test_data_on_device_auto_falls_back_when_the_table_does_not_fit(demo_dir, mo
     assert "data from the host" in capsys.readouterr().err
     table = train.device_table("on", batcher, sh)                  # `on` skips the memory test
     assert int(table["actions"].shape[0]) == len(batcher.data)
+
+
+def test_minutes_budget_on_a_run_shorter_than_its_calibration(demo_dir, tmp_path):
+    """--steps 2 with --minutes: no calibration steps beyond the last (it used to train 3)."""
+    out = _run(demo_dir, tmp_path / "short", "--steps", "2", "--minutes", "30")
+    assert out["step"] == 2
+    assert [json.loads(x)["step"] for x in (tmp_path / "short" / "log.jsonl").read_text().splitlines()] == [1, 2]

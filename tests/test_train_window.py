@@ -59,3 +59,34 @@ def test_poll_says_running_while_the_chain_lives(tmp_path):
         chain.wait()
     assert "=== chain running" in stdout
     assert (out / "results.tar.gz").is_file() and (out / "policy_success.jsonl").is_file()
+
+
+def _fetch(tmp_path: Path, src: Path, n: int) -> tuple[str, list[str]]:
+    out = tmp_path / f"out{n}"
+    out.mkdir()
+    p = subprocess.run(["bash", str(ROOT / "bench/train_window.sh"), "fetch", str(src)],
+                       env={**os.environ, "OUT": str(out)}, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    return p.stdout, sorted(f.name for f in out.iterdir())
+
+
+def test_fetch_brings_back_a_calls_worth_at_a_time(tmp_path):
+    src = tmp_path / "parts"
+    src.mkdir()
+    for i in range(4):                                    # 4 x 25 MiB: two per call under the 60 MiB cap
+        with open(src / f"bb.tar.part{i:02d}", "wb") as f:
+            f.truncate(25 * 2**20)
+    for i in range(7):
+        (src / f"small{i}").write_text("x")
+    said, got = _fetch(tmp_path, src, 1)
+    assert got == ["bb.tar.part00", "bb.tar.part01"] + [f"small{i}" for i in range(6)]   # 8 files, 50 MiB
+    assert "left: fetch again" in said
+    seen = set(got)
+    for n in range(2, 6):
+        said, got = _fetch(tmp_path, src, n)
+        assert len(got) <= 8 and sum((src / g).stat().st_size for g in got) <= 60 * 2**20
+        assert not seen & set(got)
+        seen |= set(got)
+        if "all fetched" in said:
+            break
+    assert seen == {p.name for p in src.iterdir() if p.name != ".fetched"}
