@@ -269,7 +269,18 @@ def suite_order(suite: str) -> tuple:
             SUITE_ORDER.index(base) if base in SUITE_ORDER else len(SUITE_ORDER), base)
 
 
-SuccessKey = tuple[str, str, str]           # (substrate, scale, training data)
+SuccessKey = tuple[str, str, str]           # (substrate, scale, training data [+ backbone])
+
+
+def training_setting(record: dict) -> str:
+    """A record's training data, and the backbone it started from if any (`train.py --backbone`): policies
+    of different settings are different rows, never pooled."""
+    data, bb = str(record.get("data", "-")), record.get("backbone")
+    if not bb:
+        return data
+    if not isinstance(bb, dict):
+        return f"{data}; backbone {bb}"
+    return f"{data}; backbone {bb.get('substrate', '?')} on {bb.get('data', '?')}, step {bb.get('step', '?')}"
 
 
 def group_success(rows: Rows, name: str) -> dict[SuccessKey, list[tuple[int, dict]]]:
@@ -278,7 +289,7 @@ def group_success(rows: Rows, name: str) -> dict[SuccessKey, list[tuple[int, dic
     groups: dict[SuccessKey, list[tuple[int, dict]]] = {}
     for number, r in rows:
         if isinstance(r.get("success_rate"), (int, float)) and isinstance(r.get("episodes"), int) and r["episodes"]:
-            key = (str(r.get("substrate")), str(r.get("scale")), str(r.get("data", "-")))
+            key = (str(r.get("substrate")), str(r.get("scale")), training_setting(r))
             groups.setdefault(key, []).append((number, r))
     for key, recs in groups.items():       # a grid given both as one summary and as cells would count twice
         summaries = {r["suite"] for _, r in recs if "axis" not in r and str(r.get("suite", "")).startswith("plus:")}
@@ -383,10 +394,17 @@ def render_readme_substrates(rows: Rows | None, latency_rows: Rows, name: str = 
 
 def render_contrasts(rows: Rows | None, name: str = "policy_success.jsonl") -> str:
     """The paper's substrate contrasts (bench/contrasts.py) on the substrates trained at `sim` on
-    COMPARISON_DATA."""
+    COMPARISON_DATA: one table per setting (from scratch, and each trained backbone they started from)."""
+    groups = group_success(rows or [], name)
+    settings = sorted({k[2] for k in groups if k[1] == "sim" and k[2].split(";")[0] == COMPARISON_DATA}) \
+        or [COMPARISON_DATA]
+    return "\n".join(contrast_section(groups, setting) for setting in settings)
+
+
+def contrast_section(groups: dict, setting: str) -> str:
     split: dict[str, contrasts.Split] = {}
-    for key, recs in group_success(rows or [], name).items():
-        if key[1] != "sim" or key[2] != COMPARISON_DATA:
+    for key, recs in groups.items():
+        if key[1] != "sim" or key[2] != setting:
             continue
         row = split.setdefault(key[0], {"plus": {}, "libero": {}, "steps": set(),
                                         "backbone": all(r.get("backbone") for _, r in recs)})
@@ -396,9 +414,11 @@ def render_contrasts(rows: Rows | None, name: str = "policy_success.jsonl") -> s
                 row["plus" if suite.startswith("plus:") else "libero"].setdefault(suite, []).append(r)
             if isinstance(r.get("train_steps"), int):
                 row["steps"].add(r["train_steps"])
+    title = "## The paper's contrasts at `sim`" + ("" if setting == COMPARISON_DATA else
+                                                    f" ({setting.split('; ', 1)[1]})")
     return "\n".join([
-        "## The paper's contrasts at `sim`", "",
-        f"Each pair the paper compares, on the substrates of the table above trained on `{COMPARISON_DATA}`: "
+        title, "",
+        f"Each pair the paper compares, on the substrates of the table above trained on `{setting}`: "
         "our difference a - b in points ± its SE (the two binomial SEs in quadrature) on the LIBERO-Plus grids "
         "both have, else on the unperturbed suites both have; the paper's difference at l/l/l (bench/paper.py). "
         "Reading: `holds` / `reversed` where both differences exceed 2 SE (the paper's SE taken as "

@@ -8,6 +8,7 @@
 #   bash bench/train_session.sh eval:effvla:libero_spatial # 500 episodes of RUN/final, policy_success.jsonl
 #   bash bench/train_session.sh plus:effvla:libero_spatial # the LIBERO-Plus grid of RUN/final (needs the --axes all pack)
 #   bash bench/train_session.sh backbone:oft:libero_goal   # a backbone for --backbone, in bf16 parts to fetch
+#   bash bench/train_session.sh gpu:refplus:libero_spatial # any bench/gpu_session.sh part, in the same chain
 #   bash bench/train_session.sh bench:sim      (also bench:sim:vocab, :others, bench:lll, bench:lll:big, bench:lll:A)
 #   bash bench/train_session.sh trace:sim      # the device time of a sim training step, EffVLA vs OFT
 #   bash bench/train_session.sh bench:sim:pair # two sim trainings on one GPU at once, against each alone
@@ -136,6 +137,9 @@ for part in "$@"; do
       cp "$WORK/$name.json" "$RESULTS/" && cp "$WORK/evals/$name/table_axis.csv" "$RESULTS/${name}_axis.csv" || exit 1
       python train.py record-success --ckpt "$ck" --summary "$WORK/$name.json" --suite "plus:$suite" \
         --expect-episodes "${PLUS_EXPECT:-2450}" --out "$RESULTS/policy_success.jsonl" || exit 1 ;;
+    # gpu:PART: a part of bench/gpu_session.sh in the same chain (e.g. gpu:refplus:libero_spatial, gpu:latency:all),
+    # so a window's spare minutes measure something else; its records land in $RESULTS too.
+    gpu:*) RESULTS="$RESULTS" bash bench/gpu_session.sh "${part#gpu:}" || exit 1 ;;
     *) echo "unknown part $part" >&2; exit 2 ;;
   esac
 done

@@ -211,7 +211,7 @@ def test_contrasts_read_each_pair_on_the_grids_both_have(tmp_path: Path):
 
     assert make_results.contrasts.VLM_INIT == policy.VLM_INIT
     data = make_results.COMPARISON_DATA
-    bb = {"backbone": "runs/oft_libero_90/final"}
+    bb = {}
     write(tmp_path / "policy_success.jsonl", [
         # effvla - oft_tf (paper +7.1): ours +10 on plus:libero_spatial, the only grid both have -> holds
         ok("effvla", "plus:libero_spatial", 0.60, 2450, data=data, train_steps=100, **bb),
@@ -228,10 +228,11 @@ def test_contrasts_read_each_pair_on_the_grids_both_have(tmp_path: Path):
     ])
     lines = section(make_results.render(tmp_path), "The paper's contrasts at `sim`")
     r = row(lines, "effvla - oft_tf")
-    assert r[2:] == ["+7.1", "+10.0 ± 1.4", "plus:libero_spatial", "100 / 100", "holds"]
+    assert r[2:] == ["+7.1", "+10.0 ± 1.4", "plus:libero_spatial", "100 / 100",
+                     "holds; VLM-init from an untrained LM"]
     r = row(lines, "effvla - oft")
     assert r[3:5] == ["-1.0 ± 1.9", "libero_spatial"]
-    assert r[6] == "both within noise; unequal steps"
+    assert r[6] == "both within noise; unequal steps; VLM-init from an untrained LM"
     assert row(lines, "pi0 - oft_tf")[6] == "reversed"
     assert row(lines, "effvla_r4 - effvla")[6] == ("ours differ; the paper's within its noise; "
                                                    "VLM-init from an untrained LM")
@@ -246,3 +247,22 @@ def test_contrast_reading_thresholds():
     assert c.reading(-7.1, (3.0, 1.4, ["s"])) == "reversed"
     assert c.reading(3.9, (3.0, 1.4, ["s"])) == "ours differ; the paper's within its noise"   # 3.9 < 2 sqrt2 1.4
     assert c.reading(None, None) == "not measured yet"
+
+
+def test_a_backbone_setting_is_its_own_row_and_contrast_table(tmp_path: Path):
+    data = make_results.COMPARISON_DATA
+    bb = {"substrate": "oft", "data": "expert:libero_goal", "step": 18700, "path": "/tmp/x"}
+    write(tmp_path / "policy_success.jsonl", [
+        ok("effvla", "plus:libero_spatial", 0.40, 2450, data=data, train_steps=100),
+        ok("effvla", "plus:libero_spatial", 0.60, 2450, data=data, train_steps=100, backbone=bb),
+        ok("oft_tf", "plus:libero_spatial", 0.50, 2450, data=data, train_steps=100, backbone=bb),
+    ])
+    text = make_results.render(tmp_path)
+    setting = f"{data}; backbone oft on expert:libero_goal, step 18700"
+    subs = section(text, "Substrates at `sim` scale")
+    assert row(subs, "effvla", "sim", data)[3].startswith("40.0 ± ")          # never pooled with the backbone run
+    assert row(subs, "effvla", "sim", setting)[3].startswith("60.0 ± ")
+    plain = section(text, "The paper's contrasts at `sim`\n")
+    assert row(plain, "effvla - oft_tf")[6] == "not measured yet"             # no oft_tf from scratch
+    with_bb = section(text, "The paper's contrasts at `sim` (backbone oft on expert:libero_goal, step 18700)")
+    assert row(with_bb, "effvla - oft_tf")[2:] == ["+7.1", "+10.0 ± 1.4", "plus:libero_spatial", "100 / 100", "holds"]

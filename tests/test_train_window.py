@@ -90,3 +90,12 @@ def test_fetch_brings_back_a_calls_worth_at_a_time(tmp_path):
         if "all fetched" in said:
             break
     assert seen == {p.name for p in src.iterdir() if p.name != ".fetched"}
+
+
+def test_train_session_hands_gpu_parts_to_gpu_session(tmp_path):
+    env = {**os.environ, "RESULTS": str(tmp_path / "r"), "WORK": str(tmp_path / "w")}
+    p = subprocess.run(["bash", str(ROOT / "bench/train_session.sh"), "gpu:no-such-part"], env=env,
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 1
+    assert "=== " in p.stdout and " no-such-part" in p.stdout          # gpu_session.sh's own part header
+    assert "unknown part no-such-part" in p.stderr
