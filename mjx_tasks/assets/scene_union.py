@@ -110,6 +110,24 @@ def _without_objects(root: ET.Element, objects: list[str]) -> tuple[str, dict[st
     return _portable(ET.tostring(root, encoding="unicode")), sites
 
 
+def _difference(a: str, b: str) -> str:
+    """What first tells two object-less scenes apart: bodies only one has, else the first body (or, failing
+    that, asset or option) whose description differs."""
+    ra, rb = ET.fromstring(a), ET.fromstring(b)
+    bodies = [{e.get("name"): ET.tostring(e) for e in r.iter("body")} for r in (ra, rb)]
+    only = sorted(set(bodies[0]) ^ set(bodies[1]))
+    if only:
+        return f"bodies in one scene only: {', '.join(map(str, only[:4]))}{' ...' if len(only) > 4 else ''}"
+    changed = [n for n in bodies[0] if bodies[0][n] != bodies[1][n]]
+    if changed:
+        return f"body {changed[0]} differs"
+    for tag in ("asset", "option", "default", "contact", "equality", "actuator"):
+        ea, eb = ra.find(tag), rb.find(tag)
+        if (ET.tostring(ea) if ea is not None else b"") != (ET.tostring(eb) if eb is not None else b""):
+            return f"<{tag}> differs"
+    return "other elements differ"
+
+
 def _predicate_sites(spec: dict) -> set[str]:
     return {p["site"] for p in spec["predicates"] if "site" in p}
 
@@ -138,7 +156,7 @@ def union_xml(specs: list[dict], xmls: list[str]) -> tuple[str, list[str], list[
         rest, sites = _without_objects(root, spec["objects"])
         if rest != base_rest:
             raise ValueError(f"{spec['suite']} task {spec['index']}'s scene differs from task {specs[0]['index']}'s "
-                             "in more than its free objects: no union scene")
+                             f"in more than its free objects ({_difference(base_rest, rest)}): no union scene")
         differing |= {n for n in set(sites) | set(base_sites) if sites.get(n) != base_sites.get(n)}
         for name, body in _object_bodies(root, spec["objects"]).items():
             shape = copy.deepcopy(body)
@@ -330,13 +348,48 @@ def map_states(states: np.ndarray, info: dict, task: int, m: mujoco.MjModel) -> 
     return out
 
 
+def plan(suite: str) -> list[dict[str, Any]]:
+    """Which of a suite's tasks could share a union scene: tasks in order, each joining the first group
+    whose union (`union_xml`) still holds with it, else starting a group. Per group: its tasks, how many own
+    scenes they have, and for each earlier group a task could not join, why (union_xml's one-line reason)."""
+    specs = [json.loads(export.export_task(suite, t).read_text()) for t in parse_tasks(None, get_suite(suite))]
+    xml = {s["scene"]: (paths.scene_dir() / s["scene"] / "scene.xml").read_text() for s in specs}
+    groups: list[dict[str, Any]] = []
+    for spec in specs:
+        why: dict[str, str] = {}
+        for g in groups:
+            members = [specs[t] for t in g["tasks"]] + [spec]
+            try:
+                union_xml(members, [xml[m["scene"]] for m in members])
+            except ValueError as e:
+                why[f"the group of task {g['tasks'][0]}"] = str(e)
+                continue
+            g["tasks"].append(spec["index"])
+            break
+        else:
+            groups.append({"tasks": [spec["index"]], "not_joined": why})
+    for g in groups:
+        g["own_scenes"] = len({specs[t]["scene"] for t in g["tasks"]})
+    return groups
+
+
 def main(argv: list[str] | None = None) -> None:
     import argparse
 
     p = argparse.ArgumentParser(description="Build the union scenes (and their bundles) in the scene cache.")
     p.add_argument("--suites", default=",".join(UNION_SUITES))
     p.add_argument("--force", action="store_true", help="rebuild a union already in the cache")
+    p.add_argument("--plan", action="store_true",
+                   help="build nothing: print which tasks of each suite could share a union scene, and why not")
     a = p.parse_args(argv)
+    if a.plan:
+        for suite in a.suites.split(","):
+            for g in plan(suite):
+                shared = "share one union scene" if g["own_scenes"] > 1 else "already share one scene"
+                print(f"{suite}: tasks {g['tasks']}: " + (shared if len(g["tasks"]) > 1 else "its own scene only"))
+                for other, why in g["not_joined"].items():
+                    print(f"    not with {other}: {why}")
+        return
     for suite in a.suites.split(","):
         info = build(suite, force=a.force)
         scene.load_model(info["scene"])   # builds the bundle

@@ -168,3 +168,30 @@ def test_a_union_carry_pack_holds_the_union_instead_of_the_task_scenes(union):
     assert not any(n.startswith("libero/scenes/scene_") or "/scene_" in n for n in names)
     plain, _ = carry.pack_files([f"{SUITE}:0-1"])
     assert len({f for f in plain if f.suffix == ".mjb"}) == 2
+
+
+def test_difference_names_what_tells_two_scenes_apart():
+    a = '<mujoco><option timestep="0.002"/><worldbody><body name="table"><geom size="1"/></body></worldbody></mujoco>'
+    assert scene_union._difference(a, a.replace('"table"', '"desk"')) == "bodies in one scene only: desk, table"
+    assert scene_union._difference(a, a.replace('size="1"', 'size="2"')) == "body table differs"
+    assert scene_union._difference(a, a.replace("0.002", "0.001")) == "<option> differs"
+
+
+def test_plan_groups_the_tasks_that_can_share_a_scene():
+    """libero_10 (issue 22 item 2): of its 9 scenes, the living-room tasks with a basket or two plates and the
+    two stove tasks can share a union each; the rest differ in fixtures, or (task 6) in where a goal's region sits."""
+    from mjx_tasks.assets import export
+    try:
+        for t in range(10):
+            export.export_task("libero_10", t)        # a no-op where exported
+    except Exception as e:  # noqa: BLE001 - no LIBERO assets on this machine
+        pytest.skip(f"libero_10 cannot be exported here: {e}")
+    groups = scene_union.plan("libero_10")
+    assert [g["tasks"] for g in groups] == [[0, 1, 4, 7], [2, 8], [3], [5], [6], [9]]
+    assert [g["own_scenes"] for g in groups] == [3, 2, 1, 1, 1, 1]
+    by_first = {g["tasks"][0]: g["not_joined"] for g in groups}
+    assert "flat_stove_1" in by_first[2]["the group of task 0"]
+    assert "living_room_table_plate_right_region" in by_first[6]["the group of task 0"]
+    assert "microwave_1_main" in by_first[9]["the group of task 0"]
+    if (paths.task_dir(SUITE) / "09.json").exists():
+        assert [g["tasks"] for g in scene_union.plan(SUITE)] == [list(TASKS)]
