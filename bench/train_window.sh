@@ -11,7 +11,8 @@
 # `start` installs the payload, copies the tree to /tmp/repo (later calls re-sync the working tree under a
 # running job), unpacks the scene packs, checks that every part's scenes are there (`carry check`: one line
 # naming the pack to carry if not), and runs `bench/train_session.sh PART...` in its own process session,
-# so it outlives the call; `poll` waits up to POLL_S (540) seconds for it, prints the log's tail and copies
+# so it outlives the call; `poll` waits for it until POLL_S (540) seconds after the script started (the same
+# POLL_S suits `start`, whose install and preflight come first), prints the log's tail and copies
 # the records to $OUT each time, so a machine lost mid-chain still leaves what finished: the record files
 # (policy_success / train / eval_grid .jsonl) and chain.log as they are, everything else (train logs, eval
 # summaries, axis tables, the GPU monitor) in results.tar.gz, since at most 8 files come back per call.
@@ -27,8 +28,10 @@ R=${WINDOW_RESULTS:-/tmp/results}
 PID=${WINDOW_PID:-/tmp/chain.pid}
 POLL_S=${POLL_S:-540}
 running() { kill -0 "$(cat "$PID" 2>/dev/null)" 2>/dev/null; }
+START_S=$(date +%s)
 poll() {
-  for _ in $(seq $((POLL_S / 10))); do
+  # POLL_S counts from the script's start, so `start` (install, preflight: a minute or more) returns in time too
+  while [ $(( $(date +%s) - START_S + 10 )) -le "$POLL_S" ]; do
     running || break
     sleep 10
   done
