@@ -505,7 +505,7 @@ def train(a: argparse.Namespace) -> dict:
             if step == start_step + 1:
                 jax.block_until_ready(params)
                 first_step_s = time.perf_counter() - t_start          # mostly compilation
-            if calib_at is not None and step == calib_at and step + 2 < total:   # (a shorter run needs none)
+            if calib_at is not None and step == calib_at and step + 2 <= total:   # (a shorter run needs none)
                 # Steps so far ran inside warm-up, whose LR does not depend on total_steps, so fixing
                 # the total now equals having run with it from the start.
                 jax.block_until_ready(params)
