@@ -672,26 +672,48 @@ def synthetic_config(substrate: str, scale: str, compute_dtype: str, scan_layers
 SYNTHETIC_TOTAL_STEPS = 1000   # the LR schedule's length for synthetic steps (bench, bench/train_trace.py)
 
 
-def synthetic_step(cfg: policy.PolicyConfig, batch_size: int, accum: int, fsdp: bool, mask: Any
-                   ) -> tuple[Any, Any, Any, dict, float | None]:
+def synthetic_step(cfg: policy.PolicyConfig, batch_size: int, accum: int, fsdp: bool, mask: Any,
+                   batch: dict | None = None, from_table: bool = False) -> tuple[Any, Any, Any, dict, float | None]:
     """(train step fn, params, optimiser state, device batch, FLOPs per step) on a synthetic batch of random
-    init params and fake observations: what `bench` times and bench/train_trace.py profiles."""
+    init params and fake observations (or the host `batch` given): what `bench` times and
+    bench/train_trace.py profiles. `from_table`: the step gathers its batch from a frame table."""
     params = policy.create(jax.random.PRNGKey(0), cfg)
     opt_state = optim.init(params, mask)
-    batch = {k: np.asarray(v) for k, v in policy.fake_obs(cfg, batch_size).items()}
-    batch["actions"] = np.random.default_rng(0).uniform(-1, 1, (batch_size, cfg.chunk, cfg.action_dim)
-                                                        ).astype(np.float32)
-    if cfg.substrate == "fast":
-        from effvla_jax.train_data import fast_ids_host
-        batch["fast_tokens"], batch["fast_mask"] = fast_ids_host(cfg, batch["actions"])
+    if batch is None:
+        batch = {k: np.asarray(v) for k, v in policy.fake_obs(cfg, batch_size).items()}
+        batch["actions"] = np.random.default_rng(0).uniform(-1, 1, (batch_size, cfg.chunk, cfg.action_dim)
+                                                            ).astype(np.float32)
+        if cfg.substrate == "fast":
+            from effvla_jax.train_data import fast_ids_host
+            batch["fast_tokens"], batch["fast_mask"] = fast_ids_host(cfg, batch["actions"])
     mesh = TS.make_mesh()
     shard = TS.shardings(mesh, params, opt_state, batch, fsdp=fsdp)
     params, opt_state = jax.device_put(params, shard[0]), jax.device_put(opt_state, shard[1])
     oc = optim.AdamWConfig(lr=1e-5, warmup_steps=0, total_steps=SYNTHETIC_TOTAL_STEPS)
-    fn = TS.make_train_step(cfg, oc, mask, accum, TS.AugmentConfig(), 0, shard)
+    fn = TS.make_train_step(cfg, oc, mask, accum, TS.AugmentConfig(), 0, shard, from_table=from_table)
     ns = argparse.Namespace(batch=batch_size, accum=accum, seed=0)
     flops = flops_per_step(cfg, oc, mask, TS.AugmentConfig(), ns, params, opt_state, batch)
     return fn, params, opt_state, jax.device_put(batch, shard[2]), flops
+
+
+def bench_feed(kind: str, cfg: policy.PolicyConfig, batch_size: int, accum: int, fsdp: bool, mask: Any,
+               frames: int) -> tuple[Any, Any, Any, Any, float | None]:
+    """(step fn, params, opt state, feed(step) -> the step's data arguments, FLOPs) for `bench --feed`:
+    device = one batch already on the device (the step alone); host = a batch prepared and sent from the host
+    each step, as training does with --data-on-device off; table = the frame table on the device and B
+    indices sent each step (--data-on-device on). host and table read `frames` random demo-sized frames."""
+    if kind == "device":
+        fn, params, opt_state, dev_b, flops = synthetic_step(cfg, batch_size, accum, fsdp, mask)
+        return fn, params, opt_state, lambda step: (dev_b,), flops
+    batcher = Batcher(TD.RandomFrames(frames, cfg), cfg, ActionNorm(), batch_size, 0)
+    fn, params, opt_state, dev_b, flops = synthetic_step(cfg, batch_size, accum, fsdp, mask,
+                                                         batcher.make(0), from_table=kind == "table")
+    sh = jax.tree.map(lambda x: x.sharding, dev_b)
+    if kind == "host":
+        return fn, params, opt_state, lambda step: (TS.put_batch(batcher.get(step), sh, batch_size),), flops
+    table, idx_sh = device_table("on", batcher, sh), jax.tree.leaves(sh)[0]
+    return fn, params, opt_state, lambda step: (table, jax.device_put(
+        TD.batch_frames(frames, batch_size, step, 0).astype(np.int32), idx_sh)), flops
 
 
 def parse_barrier(spec: str | None) -> tuple[Path, int] | None:
@@ -742,6 +764,10 @@ def bench(argv: list[str]) -> list[dict]:
     p.add_argument("--full-vocab", action="store_true",
                    help="the full Qwen2.5 vocabulary instead of the scale's reduced one (sim: effvla_jax/vocab.py)")
     p.add_argument("--tag", default=None, help="a label stored in each record (e.g. 'pair' for --barrier runs)")
+    p.add_argument("--feed", default="device", choices=["device", "host", "table"],
+                   help="device: one batch kept on the device (the step alone); host: batches prepared and sent "
+                        "each step (--data-on-device off); table: gathered from a frame table on the device")
+    p.add_argument("--frames", type=int, default=16384, help="--feed host|table: random frames to draw from")
     p.add_argument("--barrier", default=None, metavar="DIR:N",
                    help="after warm-up, wait until N processes have reached DIR before timing, so that benches "
                         "sharing one GPU time the same seconds (bench/train_session.sh bench:sim:pair)")
@@ -759,20 +785,20 @@ def bench(argv: list[str]) -> list[dict]:
                                "device": jax.devices()[0].device_kind, "compute_dtype": dt_name, "fsdp": a.fsdp,
                                "vocab_size": cfg.language.vocab_size, "date": time.strftime("%Y-%m-%d"),
                                "git_commit": paths.git_commit(), "command": "python train.py bench " + " ".join(argv),
-                               **({"tag": a.tag} if a.tag else {})}
+                               **({"tag": a.tag} if a.tag else {}), **({"feed": a.feed} if a.feed != "device" else {})}
         try:
-            fn, params, opt_state, dev_b, flops = synthetic_step(cfg, B, a.accum, a.fsdp, mask)
+            fn, params, opt_state, feed, flops = bench_feed(a.feed, cfg, B, a.accum, a.fsdp, mask, a.frames)
             oc_total = jnp.int32(SYNTHETIC_TOTAL_STEPS)
             t0 = time.perf_counter()
             for s in range(2):
-                params, opt_state, m = fn(params, opt_state, dev_b, jnp.int32(s), oc_total)
+                params, opt_state, m = fn(params, opt_state, *feed(s), jnp.int32(s), oc_total)
             jax.block_until_ready(m)
             rec["compile_s"] = time.perf_counter() - t0
             if barrier:
                 rec["barrier_wait_s"] = wait_at_barrier(*barrier, f"b{B}")
             t0 = time.perf_counter()
             for s in range(a.steps):
-                params, opt_state, m = fn(params, opt_state, dev_b, jnp.int32(s + 2), oc_total)
+                params, opt_state, m = fn(params, opt_state, *feed(s + 2), jnp.int32(s + 2), oc_total)
             jax.block_until_ready(m)
             dt = (time.perf_counter() - t0) / a.steps
             rec.update(fits=True, step_ms=dt * 1e3, samples_per_s=B / dt, flops_per_step=flops,
@@ -792,7 +818,7 @@ def bench(argv: list[str]) -> list[dict]:
                 raise
             rec.update(fits=False, error=msg.splitlines()[0][:300], samples_per_s=None, mfu=None)
         finally:
-            params = opt_state = dev_b = fn = batch = m = None     # free the device buffers before the next size
+            params = opt_state = feed = fn = batch = m = None     # free the device buffers before the next size
             gc.collect()
         print(json.dumps(rec), flush=True)
         recs.append(rec)

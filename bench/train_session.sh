@@ -12,6 +12,7 @@
 #   bash bench/train_session.sh bench:sim      (also bench:sim:vocab, :others, bench:lll, bench:lll:big, bench:lll:A)
 #   bash bench/train_session.sh trace:sim      # the device time of a sim training step, EffVLA vs OFT
 #   bash bench/train_session.sh bench:sim:pair # two sim trainings on one GPU at once, against each alone
+#   bash bench/train_session.sh bench:sim:feed # the step fed from the device, the host, the frame table
 # On-the-fly data (no demos:* parts, nothing on disk): DATA=expert:libero_spatial,expert:libero_object makes
 # train.py generate the expert demos in its own process (then the train part's time includes them).
 # Knobs (environment): DATA (default: the demo directories under $WORK/demos), SCALE (sim), BATCH (64),
@@ -63,6 +64,13 @@ for part in "$@"; do
           --tag pair --barrier /tmp/bench_pair:2 --record "$RESULTS/train.jsonl" &
       done
       wait ;;
+    # The training loop's data paths against the step alone (JAX only, ~3 min): one batch kept on the device,
+    # batches prepared and sent by the host (--data-on-device off), gathered from a frame table (on).
+    bench:sim:feed)
+      for f in device host table; do
+        python train.py bench --substrate "${FEED_SUBSTRATE:-effvla}" --scale sim --batches 64 --steps 200 --feed $f \
+          --frames 65536 --tag feed --record "$RESULTS/train.jsonl" || exit 1
+      done ;;
     # Where a sim training step's time goes (bench/train_trace.py: device time per kernel kind and HLO op),
     # EffVLA against OFT, whose steps have the same FLOPs but not the same time (~2 min, JAX only).
     trace:sim)

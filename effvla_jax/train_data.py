@@ -25,8 +25,8 @@ import numpy as np
 
 from effvla_jax import fast_tokenizer, policy, prompt
 
-__all__ = ["ActionNorm", "encode_instructions", "batch_frames", "Batcher", "frame_table", "obs_meta",
-           "fast_ids_host"]
+__all__ = ["ActionNorm", "encode_instructions", "batch_frames", "Batcher", "frame_table", "RandomFrames",
+           "obs_meta", "fast_ids_host"]
 
 
 
@@ -218,3 +218,27 @@ def frame_table(batcher: Batcher, rows_per_slice: int = 4096) -> dict[str, np.nd
         for k, v in part.items():
             table[k][lo:lo + len(v)] = v
     return table
+
+
+class RandomFrames:
+    """`n` frames of random images, actions and proprio of one task: a Frames for timing the data path
+    without demos (train.py bench --feed host|table)."""
+
+    def __init__(self, n: int, cfg: policy.PolicyConfig, image_size: int = 128, seed: int = 0):
+        rng = np.random.default_rng(seed)
+        self.image_size = image_size
+        self.images = rng.integers(0, 256, (n, cfg.num_images, image_size, image_size, 3), np.uint8)
+        self.actions = rng.uniform(-1, 1, (n, cfg.action_dim)).astype(np.float32)
+        self.proprio = rng.normal(size=(n, max(cfg.proprio_dim, 1))).astype(np.float32)
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+    def get(self, frames: np.ndarray, chunk: int) -> dict[str, np.ndarray]:
+        later = np.minimum(frames[:, None] + np.arange(chunk), len(self) - 1)    # one long episode
+        return {"images": self.images[frames], "actions": self.actions[later], "proprio": self.proprio[frames],
+                "task": np.zeros(len(frames), np.int64)}
+
+    @property
+    def instructions(self) -> list[str]:
+        return ["put the black bowl on the plate"]

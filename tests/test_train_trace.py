@@ -53,3 +53,17 @@ def test_bench_barrier_times_two_processes_over_the_same_seconds(tmp_path):
 def test_bench_barrier_is_checked():
     with pytest.raises(SystemExit, match="--barrier wants DIR:N"):
         train.main(["bench", "--scale", "tiny", "--barrier", "nowhere"])
+
+
+def test_bench_feeds_host_and_table_train_on_the_same_batches(tmp_path):
+    """bench --feed host / table: the same random frames through the two data paths of train.py give the
+    same steps (so their times compare the feeding alone); device keeps its one batch."""
+    recs = {}
+    for feed in ("device", "host", "table"):
+        [recs[feed]] = train.main(["bench", "--substrate", "effvla", "--scale", "tiny", "--batches", "2",
+                                   "--steps", "3", "--feed", feed, "--frames", "10",
+                                   "--record", str(tmp_path / "t.jsonl")])
+    assert recs["host"]["loss"] == pytest.approx(recs["table"]["loss"], rel=1e-5)
+    assert recs["host"]["feed"] == "host" and recs["table"]["feed"] == "table" and "feed" not in recs["device"]
+    assert all(r["fits"] and r["step_ms"] > 0 for r in recs.values())
+    assert len((tmp_path / "t.jsonl").read_text().splitlines()) == 3
