@@ -469,8 +469,11 @@ def train(a: argparse.Namespace) -> dict:
 
     def seconds() -> float:
         return spent + time.perf_counter() - t_start
-    # Calibrate on steps calib_at, calib_at + 1, both still inside warm-up (warmup >= 10 with --minutes).
-    calib_at = max(1, min(opt_cfg.warmup_steps - 2, 8)) if (a.minutes and not a.resume) else None
+    # --minutes: the step time is measured between two completed-step counts inside warm-up (>= 10 steps then).
+    calib = calibration_window(opt_cfg.warmup_steps) if (a.minutes and not a.resume) else None
+    if calib is not None and calib[1] > total:
+        calib = None                    # a run shorter than the window: --steps fixes it, the clock still stops it
+    t_calib = 0.0
     first_step_s = 0.0
     logf = open(out / "log.jsonl", "a") if primary else open(os.devnull, "w")
     step, t_last, n_last, last_m = start_step, time.perf_counter(), 0, {}
@@ -505,24 +508,21 @@ def train(a: argparse.Namespace) -> dict:
             if step == start_step + 1:
                 jax.block_until_ready(params)
                 first_step_s = time.perf_counter() - t_start          # mostly compilation
-            if calib_at is not None and step == calib_at and step + 2 <= total:   # (a shorter run needs none)
+            if calib is not None and step == calib[0]:
+                jax.block_until_ready(params)
+                t_calib = time.perf_counter()
+            elif calib is not None and step == calib[1]:
                 # Steps so far ran inside warm-up, whose LR does not depend on total_steps, so fixing
                 # the total now equals having run with it from the start.
                 jax.block_until_ready(params)
-                t0 = time.perf_counter()
-                for _ in range(2):
-                    params, opt_state, m = update(params, opt_state, step)
-                    step += 1
-                    n_last += 1
-                jax.block_until_ready(params)
-                dt = (time.perf_counter() - t0) / 2
+                dt = (time.perf_counter() - t_calib) / (calib[1] - calib[0])
                 left = deadline - time.perf_counter() - recompiles * first_step_s   # a resumed process compiles again
                 total = max(step + 1, step + int(left / dt * 0.97))
                 if a.steps is not None:
                     total = min(total, a.steps)
                 total = int(multihost.agree(total))   # process 0's clock decides for all
                 opt_cfg = TS.replace_total_steps(opt_cfg, total)
-                calib_at = None
+                calib = None
                 say(f"\n[train] {dt * 1e3:.0f} ms/step: {total} steps fit --minutes {a.minutes}")
                 if bar:
                     bar.total = total - start_step
@@ -600,6 +600,14 @@ def throughput_record(a: argparse.Namespace, cfg, log_path: Path, start_step: in
             "compute_dtype": cfg.compute_dtype, "device": jax.devices()[0].device_kind,
             "devices": jax.device_count(), "processes": jax.process_count(), "date": time.strftime("%Y-%m-%d"),
             "git_commit": paths.git_commit(), "command": a.command}
+
+
+def calibration_window(warmup_steps: int) -> tuple[int, int]:
+    """(first, last) completed-step counts between which `--minutes` measures the step time: after the first
+    few steps (compilation, caches), up to 100 steps, and all inside warm-up, whose learning rate does not
+    depend on the total that the measurement then fixes."""
+    first = max(1, min(warmup_steps // 4, 20))
+    return first, max(first + 1, min(warmup_steps, first + 100))
 
 
 def clock_stops(deadline: float | None, pause_at: float | None) -> tuple[bool, bool]:

@@ -303,3 +303,16 @@ def test_minutes_budget_on_a_run_shorter_than_its_calibration(demo_dir, tmp_path
     out = _run(demo_dir, tmp_path / "short", "--steps", "2", "--minutes", "30")
     assert out["step"] == 2
     assert [json.loads(x)["step"] for x in (tmp_path / "short" / "log.jsonl").read_text().splitlines()] == [1, 2]
+
+
+def test_calibration_window_stays_inside_warm_up(demo_dir, tmp_path):
+    assert train.calibration_window(500) == (20, 120)        # 100 steps after the first 20
+    assert train.calibration_window(10) == (2, 10)
+    assert train.calibration_window(2) == (1, 2)
+    for w in range(2, 700, 7):
+        first, last = train.calibration_window(w)
+        assert 1 <= first < last <= w
+    # the measured steps are logged like any other (log-every 1: every step once)
+    _run(demo_dir, tmp_path / "b", "--warmup", "10", "--steps", "12", "--minutes", "30")
+    steps = [json.loads(x)["step"] for x in (tmp_path / "b" / "log.jsonl").read_text().splitlines()]
+    assert steps == list(range(1, 13))
