@@ -101,6 +101,17 @@ def device_table(mode: str, batcher: Batcher, batch_shardings: Any) -> dict | No
     return table
 
 
+def step_feed(batcher: Batcher, table: dict | None, batch_shardings: Any) -> Any:
+    """feed(step) -> the train step's data arguments: the batch prepared on the host and sent (no table), or
+    the device table and the step's frame indices (make_train_step(from_table=True))."""
+    if table is None:
+        return lambda step: (TS.put_batch(batcher.get(step), batch_shardings, batcher.batch),)
+    idx_sharding = jax.tree.leaves(batch_shardings)[0]
+    n = len(batcher.data)
+    return lambda step: (table, jax.device_put(
+        TD.batch_frames(n, batcher.batch, step, batcher.seed).astype(np.int32), idx_sharding))
+
+
 # ----------------------------------------------------------------------------- args
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
@@ -410,15 +421,7 @@ def train(a: argparse.Namespace) -> dict:
     opt_state = jax.device_put(opt_state, shard[1])
 
     table = device_table(a.data_on_device, batcher, shard[2])
-    if table is None:
-        def feed(step: int) -> tuple:
-            return (TS.put_batch(batcher.get(step), shard[2], a.batch),)
-    else:
-        idx_sharding = jax.tree.leaves(shard[2])[0]
-
-        def feed(step: int) -> tuple:
-            idx = TD.batch_frames(len(data), a.batch, step, a.seed).astype(np.int32)
-            return table, jax.device_put(idx, idx_sharding)
+    feed = step_feed(batcher, table, shard[2])
 
     # One compiled step for the whole run: the schedule's length is an argument (fixed after calibration).
     opt_cfg = TS.replace_total_steps(opt_cfg, total)
@@ -717,11 +720,8 @@ def bench_feed(kind: str, cfg: policy.PolicyConfig, batch_size: int, accum: int,
     fn, params, opt_state, dev_b, flops = synthetic_step(cfg, batch_size, accum, fsdp, mask,
                                                          batcher.make(0), from_table=kind == "table")
     sh = jax.tree.map(lambda x: x.sharding, dev_b)
-    if kind == "host":
-        return fn, params, opt_state, lambda step: (TS.put_batch(batcher.get(step), sh, batch_size),), flops
-    table, idx_sh = device_table("on", batcher, sh), jax.tree.leaves(sh)[0]
-    return fn, params, opt_state, lambda step: (table, jax.device_put(
-        TD.batch_frames(frames, batch_size, step, 0).astype(np.int32), idx_sh)), flops
+    table = device_table("on", batcher, sh) if kind == "table" else None
+    return fn, params, opt_state, step_feed(batcher, table, sh), flops
 
 
 def parse_barrier(spec: str | None) -> tuple[Path, int] | None:

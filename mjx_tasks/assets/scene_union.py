@@ -232,6 +232,11 @@ def own_layout(m: mujoco.MjModel) -> dict[str, Any]:
 # Build and load
 # ---------------------------------------------------------------------------------------------
 
+def _task_specs(suite: str) -> list[dict]:
+    """Every task JSON of the suite, exporting the missing ones."""
+    return [json.loads(export.export_task(suite, t).read_text()) for t in parse_tasks(None, get_suite(suite))]
+
+
 def build(suite: str, force: bool = False) -> dict[str, Any]:
     """Write the suite's union scene (scenes/<id>/scene.xml, robot.json) and its description
     (unions/<suite>.json) into the scene cache, exporting missing tasks first; returns the description.
@@ -241,7 +246,7 @@ def build(suite: str, force: bool = False) -> dict[str, Any]:
         info = json.loads(out.read_text())
         if info.get("version") == UNION_VERSION:
             return info
-    specs = [json.loads(export.export_task(suite, t).read_text()) for t in parse_tasks(None, get_suite(suite))]
+    specs = _task_specs(suite)
     sids = [s["scene"] for s in specs]
     xmls = [(paths.scene_dir() / sid / "scene.xml").read_text() for sid in sids]
     robots = {(paths.scene_dir() / sid / "robot.json").read_text() for sid in set(sids)}
@@ -352,7 +357,7 @@ def plan(suite: str) -> list[dict[str, Any]]:
     """Which of a suite's tasks could share a union scene: tasks in order, each joining the first group
     whose union (`union_xml`) still holds with it, else starting a group. Per group: its tasks, how many own
     scenes they have, and for each earlier group a task could not join, why (union_xml's one-line reason)."""
-    specs = [json.loads(export.export_task(suite, t).read_text()) for t in parse_tasks(None, get_suite(suite))]
+    specs = _task_specs(suite)
     xml = {s["scene"]: (paths.scene_dir() / s["scene"] / "scene.xml").read_text() for s in specs}
     groups: list[dict[str, Any]] = []
     for spec in specs:
