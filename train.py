@@ -34,7 +34,6 @@ import json
 import math
 import os
 import platform
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -45,74 +44,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from effvla_jax import checkpoint, multihost, optim, policy, scales
+from effvla_jax import train_bench as TB
 from effvla_jax import train_step as TS
-from effvla_jax import train_data as TD
 from effvla_jax.train_data import ActionNorm, Batcher, obs_meta
+from effvla_jax.train_feed import device_table, step_feed
+from effvla_jax.train_run import Run, calibration_window, clock_stops, log_line, on_gpu, peak_flops, say
 from mjx_tasks.assets import paths
 
-PEAK_BF16_TFLOPS = {"H100": 989.4, "H200": 989.4, "H800": 989.4, "A100": 312.0, "L40S": 362.0, "RTX 5090": 209.5}
-
-
-def peak_flops(override: float | None) -> float | None:
-    """Dense bf16 peak of all the run's devices (every process's), or None where unknown (CPU)."""
-    if override:
-        return override * 1e12 * jax.device_count()
-    kind = jax.devices()[0].device_kind
-    for k, v in PEAK_BF16_TFLOPS.items():
-        if k in kind:
-            return v * 1e12 * jax.device_count()
-    return None
-
-
-def on_gpu() -> bool:
-    return jax.devices()[0].platform == "gpu"
-
-
-# The frame table may take this share of one device's memory (the rest is the model's).
-TABLE_MEMORY_SHARE = 0.35
-
-
-def device_table(mode: str, batcher: Batcher, batch_shardings: Any) -> dict | None:
-    """The demo frames as a table on every device (`--data-on-device`), or None for batches sent from the
-    host each step. auto: on for a single process whose table fits TABLE_MEMORY_SHARE of a device's memory
-    (a device that reports none, like the CPU, counts as fitting) and of the host's; on: the same without
-    the memory tests."""
-    if mode == "off":
-        return None
-    if jax.process_count() > 1:
-        if mode == "on":
-            raise SystemExit("train.py: --data-on-device on needs a single process (each process feeds its own rows)")
-        return None
-    need = batcher.row_bytes() * len(batcher.data)
-    stats = jax.local_devices()[0].memory_stats() or {}
-    limit = stats.get("bytes_limit")
-    ram = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")   # the table is built on the host first
-    for where, size in (("the device's", limit), ("the host's", ram)):
-        if mode == "auto" and size and need > TABLE_MEMORY_SHARE * size:
-            say(f"[train] data from the host: the frame table ({need / 1e9:.1f} GB) exceeds "
-                f"{TABLE_MEMORY_SHARE:.0%} of {where} {size / 1e9:.0f} GB")
-            return None
-    t0 = time.perf_counter()
-    host = TD.frame_table(batcher)
-    table = jax.device_put(host, TS.table_shardings(batch_shardings))   # the same keys as a batch
-    jax.block_until_ready(table)
-    say(f"[train] data on the device: {len(batcher.data)} frames, {need / 1e9:.2f} GB, "
-        f"in {time.perf_counter() - t0:.1f} s")
-    return table
-
-
-def step_feed(batcher: Batcher, table: dict | None, batch_shardings: Any) -> Any:
-    """feed(step) -> the train step's data arguments: the batch prepared on the host and sent (no table), or
-    the device table and the step's frame indices (make_train_step(from_table=True))."""
-    if table is None:
-        return lambda step: (TS.put_batch(batcher.get(step), batch_shardings, batcher.batch),)
-    idx_sharding = jax.tree.leaves(batch_shardings)[0]
-    n = len(batcher.data)
-    return lambda step: (table, jax.device_put(
-        TD.batch_frames(n, batcher.batch, step, batcher.seed).astype(np.int32), idx_sharding))
-
-
-# ----------------------------------------------------------------------------- args
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -128,8 +66,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--demo-max-steps", type=int, default=None, help=argparse.SUPPRESS)   # tests: short episodes
     p.add_argument("--demo-keep-failed", action="store_true", help=argparse.SUPPRESS)    # tests
     p.add_argument("--union-scenes", action="store_true",
-                   help="expert: sources and --eval-suite runs put libero_object's tasks in its union scene "
-                        "(one batch and one compilation for the suite instead of one per task)")
+                   help="expert: sources and --eval-suite runs put tasks that have a union scene (libero_object's, "
+                        "libero_10's 0,1,4,7 and 2,8) in it "
+                        "(one batch and one compilation per union instead of one per task)")
     p.add_argument("--out", default=None, help="run directory (default runs/<substrate>-<scale>-<stage>)")
     p.add_argument("--init", default=None, help="start from this checkpoint's params (e.g. the stage-A result)")
     p.add_argument("--backbone", default=None, metavar="CKPT_OR_RUN_DIR",
@@ -301,57 +240,6 @@ def fit_fast(cfg: policy.PolicyConfig, data, norm: ActionNorm, seed: int, n: int
     return policy.with_fast_tokenizer(cfg, fast_tokenizer.fit(chunks, cfg.fast))
 
 
-# ----------------------------------------------------------------------------- run directory
-
-class Run:
-    def __init__(self, out: Path):
-        self.out = out
-        self.ckpt = out / "ckpt"
-
-    def latest(self) -> Path | None:
-        f = self.ckpt / "LATEST"
-        if not f.is_file():
-            return None
-        p = self.ckpt / f.read_text().strip()
-        if not checkpoint.is_checkpoint(p):
-            raise SystemExit(f"train.py: {f} names {p.name}, which is not a complete checkpoint")
-        return p
-
-    def save(self, step: int, params, cfg, meta: dict, opt_state, keep: int) -> Path:
-        """Every process calls it at the same step (the gather of sharded leaves is collective); process 0
-        writes, and all leave together."""
-        name = f"step_{step:07d}"
-        params, opt_state = multihost.to_host(params), multihost.to_host(opt_state)
-        if multihost.is_primary():
-            checkpoint.save(self.ckpt / name, params, cfg, meta, extra={"opt_state": opt_state})
-            tmp = self.ckpt / "LATEST.tmp"
-            tmp.write_text(name)
-            tmp.replace(self.ckpt / "LATEST")
-            olds = sorted(p for p in self.ckpt.glob("step_*") if p.is_dir() and p.name != name)
-            for p in olds[:max(0, len(olds) - (keep - 1))]:
-                shutil.rmtree(p, ignore_errors=True)
-        multihost.barrier(f"train: checkpoint {name} written")
-        return (self.ckpt / name).absolute()
-
-    def save_final(self, params, cfg, meta: dict) -> Path:
-        params = multihost.to_host(params)
-        if multihost.is_primary():
-            checkpoint.save(self.out / "final", params, cfg, meta)
-        multihost.barrier("train: final checkpoint written")
-        return (self.out / "final").absolute()
-
-
-def say(msg: str) -> None:
-    """A message on stderr, from process 0 only (the others would repeat it)."""
-    if multihost.is_primary():
-        print(msg, file=sys.stderr)
-
-
-def log_line(f, rec: dict) -> None:
-    f.write(json.dumps(rec) + "\n")
-    f.flush()
-
-
 # ----------------------------------------------------------------------------- training
 
 def _to_float(m: dict) -> dict:
@@ -428,7 +316,8 @@ def train(a: argparse.Namespace) -> dict:
     step_fn = TS.make_train_step(cfg, opt_cfg, mask, a.accum, aug, a.seed, shard, from_table=table is not None)
     n_params = policy.count_params(params)
     n_train = sum(policy.count_params(params[k]) for k in params if mask[k])
-    flops = flops_per_step(cfg, opt_cfg, mask, aug, a, params, opt_state, b0)
+    flops = TB.flops_per_step(cfg, opt_cfg, mask, aug, params, opt_state, b0,
+                               batch_size=a.batch, accum=a.accum, seed=a.seed)
     peak = peak_flops(a.peak_tflops)
     args_rec = {**vars(a), "total_steps": total, "warmup_steps": opt_cfg.warmup_steps,
                 "processes": jax.process_count()}
@@ -605,26 +494,6 @@ def throughput_record(a: argparse.Namespace, cfg, log_path: Path, start_step: in
             "git_commit": paths.git_commit(), "command": a.command}
 
 
-def calibration_window(warmup_steps: int) -> tuple[int, int]:
-    """(first, last) completed-step counts between which `--minutes` measures the step time: after the first
-    few steps (compilation, caches), up to 100 steps, and all inside warm-up, whose learning rate does not
-    depend on the total that the measurement then fixes."""
-    first = max(1, min(warmup_steps // 4, 20))
-    return first, max(first + 1, min(warmup_steps, first + 100))
-
-
-def clock_stops(deadline: float | None, pause_at: float | None) -> tuple[bool, bool]:
-    """(--minutes budget spent, --session-minutes reached) now; across processes, process 0's clock
-    decides for all (so every process stops at the same step)."""
-    if deadline is None and pause_at is None:
-        return False, False
-    now = time.perf_counter()
-    flags = (deadline is not None and now > deadline, pause_at is not None and now > pause_at)
-    if jax.process_count() > 1:
-        flags = tuple(bool(x) for x in multihost.agree(np.asarray(flags)))
-    return flags
-
-
 def quick_eval(a: argparse.Namespace, run: Run, step: int, params, cfg, meta: dict) -> dict:
     """Success rate of the current params through the eval engine (in-process, so it shares the
     device with training); a failing eval is logged, never fatal to the run."""
@@ -648,111 +517,7 @@ def quick_eval(a: argparse.Namespace, run: Run, step: int, params, cfg, meta: di
     return rec
 
 
-def flops_per_step(cfg, opt_cfg, mask, aug, a, params, opt_state, batch) -> float | None:
-    """XLA's FLOPs of one update: the accum=1 step on one micro-batch, times accum (XLA counts a scan
-    body once); falls back to the analytic estimate."""
-    micro = a.batch // a.accum
-    mb = jax.tree.map(lambda x: jax.ShapeDtypeStruct((micro,) + x.shape[1:], x.dtype), batch)
-    fn = TS.make_train_step(cfg, opt_cfg, mask, 1, aug, a.seed, donate=False)
-    sp = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), (params, opt_state))
-    try:
-        cost = fn.lower(sp[0], sp[1], mb, jnp.int32(0), jnp.int32(opt_cfg.total_steps)).cost_analysis()
-        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-        f = float(cost["flops"]) if cost and cost.get("flops") else None
-    except Exception:  # noqa: BLE001 - best effort
-        f = None
-    if not f:
-        f = TS.analytic_flops(cfg, params, mask, micro)
-    return f * a.accum
-
-
 # ----------------------------------------------------------------------------- bench
-
-def synthetic_config(substrate: str, scale: str, compute_dtype: str, scan_layers: bool = False,
-                     attn_impl: str | None = None, full_vocab: bool = False) -> policy.PolicyConfig:
-    """The config `bench` and bench/train_trace.py train: fp32 masters, FAST with a synthetic tokenizer."""
-    cfg = scales.make_config(substrate, scale, compute_dtype=compute_dtype, param_dtype="float32",
-                             scan_layers=True if scan_layers else None, attn_impl=attn_impl,
-                             **({"token_map": None} if full_vocab else {}))
-    if cfg.substrate == "fast":
-        from effvla_jax.heads import fast as fh
-        cfg = policy.with_fast_tokenizer(cfg, fh.synthetic_tokenizer(cfg.fast))
-    return cfg
-
-
-SYNTHETIC_TOTAL_STEPS = 1000   # the LR schedule's length for synthetic steps (bench, bench/train_trace.py)
-
-
-def synthetic_step(cfg: policy.PolicyConfig, batch_size: int, accum: int, fsdp: bool, mask: Any,
-                   batch: dict | None = None, from_table: bool = False) -> tuple[Any, Any, Any, dict, float | None]:
-    """(train step fn, params, optimiser state, device batch, FLOPs per step) on a synthetic batch of random
-    init params and fake observations (or the host `batch` given): what `bench` times and
-    bench/train_trace.py profiles. `from_table`: the step gathers its batch from a frame table."""
-    params = policy.create(jax.random.PRNGKey(0), cfg)
-    opt_state = optim.init(params, mask)
-    if batch is None:
-        batch = {k: np.asarray(v) for k, v in policy.fake_obs(cfg, batch_size).items()}
-        batch["actions"] = np.random.default_rng(0).uniform(-1, 1, (batch_size, cfg.chunk, cfg.action_dim)
-                                                            ).astype(np.float32)
-        if cfg.substrate == "fast":
-            from effvla_jax.train_data import fast_ids_host
-            batch["fast_tokens"], batch["fast_mask"] = fast_ids_host(cfg, batch["actions"])
-    mesh = TS.make_mesh()
-    shard = TS.shardings(mesh, params, opt_state, batch, fsdp=fsdp)
-    params, opt_state = jax.device_put(params, shard[0]), jax.device_put(opt_state, shard[1])
-    oc = optim.AdamWConfig(lr=1e-5, warmup_steps=0, total_steps=SYNTHETIC_TOTAL_STEPS)
-    fn = TS.make_train_step(cfg, oc, mask, accum, TS.AugmentConfig(), 0, shard, from_table=from_table)
-    ns = argparse.Namespace(batch=batch_size, accum=accum, seed=0)
-    flops = flops_per_step(cfg, oc, mask, TS.AugmentConfig(), ns, params, opt_state, batch)
-    return fn, params, opt_state, jax.device_put(batch, shard[2]), flops
-
-
-def bench_feed(kind: str, cfg: policy.PolicyConfig, batch_size: int, accum: int, fsdp: bool, mask: Any,
-               frames: int) -> tuple[Any, Any, Any, Any, float | None]:
-    """(step fn, params, opt state, feed(step) -> the step's data arguments, FLOPs) for `bench --feed`:
-    device = one batch already on the device (the step alone); host = a batch prepared and sent from the host
-    each step, as training does with --data-on-device off; table = the frame table on the device and B
-    indices sent each step (--data-on-device on). host and table read `frames` random demo-sized frames."""
-    if kind == "device":
-        fn, params, opt_state, dev_b, flops = synthetic_step(cfg, batch_size, accum, fsdp, mask)
-        return fn, params, opt_state, lambda step: (dev_b,), flops
-    batcher = Batcher(TD.RandomFrames(frames, cfg), cfg, ActionNorm(), batch_size, 0)
-    fn, params, opt_state, dev_b, flops = synthetic_step(cfg, batch_size, accum, fsdp, mask,
-                                                         batcher.make(0), from_table=kind == "table")
-    sh = jax.tree.map(lambda x: x.sharding, dev_b)
-    table = device_table("on", batcher, sh) if kind == "table" else None
-    return fn, params, opt_state, step_feed(batcher, table, sh), flops
-
-
-def parse_barrier(spec: str | None) -> tuple[Path, int] | None:
-    """--barrier DIR:N -> (DIR, N)."""
-    if spec is None:
-        return None
-    d, sep, n = spec.rpartition(":")
-    if not sep or not d or not n.isdigit() or int(n) < 1:
-        raise SystemExit(f"train.py bench: --barrier wants DIR:N (N >= 1 processes), got {spec!r}")
-    return Path(d), int(n)
-
-
-def arrive_at_barrier(root: Path, name: str) -> Path:
-    """Mark this process as arrived at barrier `name` under `root` (also on failure, so no one waits for it)."""
-    d = root / name
-    d.mkdir(parents=True, exist_ok=True)
-    (d / f"{os.getpid()}").touch()
-    return d
-
-
-def wait_at_barrier(root: Path, n: int, name: str, timeout_s: float = 900.0) -> float:
-    """Arrive at barrier `name` under `root` and wait until `n` processes have (seconds waited)."""
-    d = arrive_at_barrier(root, name)
-    t0 = time.perf_counter()
-    while len(list(d.iterdir())) < n:
-        if time.perf_counter() - t0 > timeout_s:
-            raise SystemExit(f"train.py bench: only {len(list(d.iterdir()))} of {n} processes reached {d} "
-                             f"in {timeout_s:.0f} s")
-        time.sleep(0.05)
-    return time.perf_counter() - t0
-
 
 def bench(argv: list[str]) -> list[dict]:
     """Throughput on synthetic batches (no demos needed): one record per batch size."""
@@ -780,9 +545,9 @@ def bench(argv: list[str]) -> list[dict]:
                    help="after warm-up, wait until N processes have reached DIR before timing, so that benches "
                         "sharing one GPU time the same seconds (bench/train_session.sh bench:sim:pair)")
     a = p.parse_args(argv)
-    barrier = parse_barrier(a.barrier)
+    barrier = TB.parse_barrier(a.barrier)
     dt_name = a.compute_dtype or ("bfloat16" if on_gpu() else "float32")
-    cfg = synthetic_config(a.substrate, a.scale, dt_name, a.scan_layers, a.attn_impl, a.full_vocab)
+    cfg = TB.synthetic_config(a.substrate, a.scale, dt_name, a.scan_layers, a.attn_impl, a.full_vocab)
     mask = TS.stage_mask(a.stage)
     peak = peak_flops(a.peak_tflops)
     recs = []
@@ -795,24 +560,13 @@ def bench(argv: list[str]) -> list[dict]:
                                "git_commit": paths.git_commit(), "command": "python train.py bench " + " ".join(argv),
                                **({"tag": a.tag} if a.tag else {}), **({"feed": a.feed} if a.feed != "device" else {})}
         try:
-            fn, params, opt_state, feed, flops = bench_feed(a.feed, cfg, B, a.accum, a.fsdp, mask, a.frames)
-            oc_total = jnp.int32(SYNTHETIC_TOTAL_STEPS)
-            t0 = time.perf_counter()
-            for s in range(2):
-                params, opt_state, m = fn(params, opt_state, *feed(s), jnp.int32(s), oc_total)
-            jax.block_until_ready(m)
-            rec["compile_s"] = time.perf_counter() - t0
-            if barrier:
-                rec["barrier_wait_s"] = wait_at_barrier(*barrier, f"b{B}")
-            t0 = time.perf_counter()
-            for s in range(a.steps):
-                params, opt_state, m = fn(params, opt_state, *feed(s + 2), jnp.int32(s + 2), oc_total)
-            jax.block_until_ready(m)
-            dt = (time.perf_counter() - t0) / a.steps
-            rec.update(fits=True, step_ms=dt * 1e3, samples_per_s=B / dt, flops_per_step=flops,
+            fn, params, opt_state, feed, flops = TB.bench_feed(a.feed, cfg, B, a.accum, a.fsdp, mask, a.frames)
+            rec["params_m"] = policy.count_params(params) / 1e6     # before the timed steps donate the buffers
+            rec.update(TB.time_feed(fn, params, opt_state, feed, a.steps, barrier, f"b{B}"))
+            dt = rec["step_ms"] / 1e3
+            rec.update(fits=True, samples_per_s=B / dt, flops_per_step=flops,
                        tflops=flops / dt / 1e12 if flops else None,
-                       mfu=flops / dt / peak if flops and peak else None, loss=float(m["loss"]),
-                       params_m=policy.count_params(params) / 1e6)
+                       mfu=flops / dt / peak if flops and peak else None)
             try:
                 ms = jax.devices()[0].memory_stats() or {}
                 rec["peak_mem_gb"] = ms.get("peak_bytes_in_use", 0) / 2**30 or None
@@ -820,13 +574,13 @@ def bench(argv: list[str]) -> list[dict]:
                 pass
         except Exception as e:  # noqa: BLE001 - OOM is a result here, not a crash
             if barrier and "barrier_wait_s" not in rec:
-                arrive_at_barrier(barrier[0], f"b{B}")
+                TB.arrive_at_barrier(barrier[0], f"b{B}")
             msg = str(e)
             if "RESOURCE_EXHAUSTED" not in msg and "out of memory" not in msg.lower():
                 raise
             rec.update(fits=False, error=msg.splitlines()[0][:300], samples_per_s=None, mfu=None)
         finally:
-            params = opt_state = feed = fn = batch = m = None     # free the device buffers before the next size
+            params = opt_state = feed = fn = None     # free the device buffers before the next size
             gc.collect()
         print(json.dumps(rec), flush=True)
         recs.append(rec)

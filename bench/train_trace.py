@@ -26,13 +26,14 @@ def trace_steps(substrate: str, scale: str, batch: int, steps: int, stage: str, 
     import jax
     import jax.numpy as jnp
 
-    import train
+    from effvla_jax import train_bench as TB
     from effvla_jax import train_step as TS
+    from effvla_jax.train_run import on_gpu
 
-    dt_name = compute_dtype or ("bfloat16" if train.on_gpu() else "float32")
-    cfg = train.synthetic_config(substrate, scale, dt_name, attn_impl=attn_impl)
-    fn, params, opt_state, dev_b, flops = train.synthetic_step(cfg, batch, 1, False, TS.stage_mask(stage))
-    total = jnp.int32(train.SYNTHETIC_TOTAL_STEPS)
+    dt_name = compute_dtype or ("bfloat16" if on_gpu() else "float32")
+    cfg = TB.synthetic_config(substrate, scale, dt_name, attn_impl=attn_impl)
+    fn, params, opt_state, dev_b, flops = TB.synthetic_step(cfg, batch, 1, False, TS.stage_mask(stage))
+    total = jnp.int32(TB.SYNTHETIC_TOTAL_STEPS)
     for s in range(2):   # compile + warm up outside the trace
         params, opt_state, m = fn(params, opt_state, dev_b, jnp.int32(s), total)
     jax.block_until_ready(m)

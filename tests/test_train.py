@@ -21,6 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import train  # noqa: E402
 from effvla_jax import checkpoint, optim, policy, scales  # noqa: E402
 from effvla_jax import train_data as TD  # noqa: E402
+from effvla_jax import train_feed, train_run  # noqa: E402
 from effvla_jax import train_step as TS  # noqa: E402
 from effvla_jax.weights import CheckpointError  # noqa: E402
 from demo_helpers import write_constructed_demos as _write  # noqa: E402
@@ -290,11 +291,11 @@ def test_data_on_device_auto_falls_back_when_the_table_does_not_fit(demo_dir, mo
         def memory_stats(self):
             return {"bytes_limit": 1000}
 
-    assert train.device_table("off", batcher, sh) is None
-    monkeypatch.setattr(train.jax, "local_devices", lambda: [Small()])
-    assert train.device_table("auto", batcher, sh) is None
+    assert train_feed.device_table("off", batcher, sh) is None
+    monkeypatch.setattr(train_feed.jax, "local_devices", lambda: [Small()])
+    assert train_feed.device_table("auto", batcher, sh) is None
     assert "data from the host" in capsys.readouterr().err
-    table = train.device_table("on", batcher, sh)                  # `on` skips the memory test
+    table = train_feed.device_table("on", batcher, sh)                  # `on` skips the memory test
     assert int(table["actions"].shape[0]) == len(batcher.data)
 
 
@@ -306,11 +307,11 @@ def test_minutes_budget_on_a_run_shorter_than_its_calibration(demo_dir, tmp_path
 
 
 def test_calibration_window_stays_inside_warm_up(demo_dir, tmp_path):
-    assert train.calibration_window(500) == (20, 120)        # 100 steps after the first 20
-    assert train.calibration_window(10) == (2, 10)
-    assert train.calibration_window(2) == (1, 2)
+    assert train_run.calibration_window(500) == (20, 120)        # 100 steps after the first 20
+    assert train_run.calibration_window(10) == (2, 10)
+    assert train_run.calibration_window(2) == (1, 2)
     for w in range(2, 700, 7):
-        first, last = train.calibration_window(w)
+        first, last = train_run.calibration_window(w)
         assert 1 <= first < last <= w
     # the measured steps are logged like any other (log-every 1: every step once)
     _run(demo_dir, tmp_path / "b", "--warmup", "10", "--steps", "12", "--minutes", "30")

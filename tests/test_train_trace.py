@@ -1,5 +1,5 @@
-"""`train.py bench` and bench/train_trace.py train the same synthetic step (train.synthetic_config /
-synthetic_step): the bench times it, the trace profiles it. On CPU the trace has host events only."""
+"""`train.py bench` and bench/train_trace.py train the same synthetic step (effvla_jax.train_bench:
+synthetic_config / synthetic_step): the bench times it, the trace profiles it. On CPU the trace has host events only."""
 from __future__ import annotations
 
 import json

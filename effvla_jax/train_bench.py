@@ -1,0 +1,146 @@
+"""The synthetic train step that `train.py bench` times and bench/train_trace.py profiles: random init
+params, fake observations (or random demo-sized frames fed as training feeds them: `bench_feed`), fp32
+masters, and XLA's FLOP count for MFU. Also the file barrier that lets several bench processes sharing one
+GPU time the same seconds (bench/train_session.sh bench:sim:pair)."""
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from effvla_jax import optim, policy, scales
+from effvla_jax import train_data as TD
+from effvla_jax import train_step as TS
+from effvla_jax.heads import fast as fh
+from effvla_jax.train_data import ActionNorm, Batcher, fast_ids_host
+from effvla_jax.train_feed import device_table, step_feed
+
+
+def flops_per_step(cfg: policy.PolicyConfig, opt_cfg: optim.AdamWConfig, mask: Any, aug: TS.AugmentConfig,
+                   params: Any, opt_state: Any, batch: dict, *, batch_size: int, accum: int, seed: int) -> float | None:
+    """XLA's FLOPs of one update: the accum=1 step on one micro-batch, times accum (XLA counts a scan
+    body once); falls back to the analytic estimate."""
+    micro = batch_size // accum
+    mb = jax.tree.map(lambda x: jax.ShapeDtypeStruct((micro,) + x.shape[1:], x.dtype), batch)
+    fn = TS.make_train_step(cfg, opt_cfg, mask, 1, aug, seed, donate=False)
+    sp = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), (params, opt_state))
+    try:
+        cost = fn.lower(sp[0], sp[1], mb, jnp.int32(0), jnp.int32(opt_cfg.total_steps)).cost_analysis()
+        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+        f = float(cost["flops"]) if cost and cost.get("flops") else None
+    except Exception:  # noqa: BLE001 - best effort
+        f = None
+    if not f:
+        f = TS.analytic_flops(cfg, params, mask, micro)
+    return f * accum
+
+
+def synthetic_config(substrate: str, scale: str, compute_dtype: str, scan_layers: bool = False,
+                     attn_impl: str | None = None, full_vocab: bool = False) -> policy.PolicyConfig:
+    """The config `bench` and bench/train_trace.py train: fp32 masters, FAST with a synthetic tokenizer."""
+    cfg = scales.make_config(substrate, scale, compute_dtype=compute_dtype, param_dtype="float32",
+                             scan_layers=True if scan_layers else None, attn_impl=attn_impl,
+                             **({"token_map": None} if full_vocab else {}))
+    if cfg.substrate == "fast":
+        cfg = policy.with_fast_tokenizer(cfg, fh.synthetic_tokenizer(cfg.fast))
+    return cfg
+
+
+SYNTHETIC_TOTAL_STEPS = 1000   # the LR schedule's length for synthetic steps (bench, bench/train_trace.py)
+
+
+def synthetic_step(cfg: policy.PolicyConfig, batch_size: int, accum: int, fsdp: bool, mask: Any,
+                   batch: dict | None = None, from_table: bool = False) -> tuple[Any, Any, Any, dict, float | None]:
+    """(train step fn, params, optimiser state, device batch, FLOPs per step) on a synthetic batch of random
+    init params and fake observations (or the host `batch` given): what `bench` times and
+    bench/train_trace.py profiles. `from_table`: the step gathers its batch from a frame table."""
+    params = policy.create(jax.random.PRNGKey(0), cfg)
+    opt_state = optim.init(params, mask)
+    if batch is None:
+        batch = {k: np.asarray(v) for k, v in policy.fake_obs(cfg, batch_size).items()}
+        batch["actions"] = np.random.default_rng(0).uniform(-1, 1, (batch_size, cfg.chunk, cfg.action_dim)
+                                                            ).astype(np.float32)
+        if cfg.substrate == "fast":
+            batch["fast_tokens"], batch["fast_mask"] = fast_ids_host(cfg, batch["actions"])
+    mesh = TS.make_mesh()
+    shard = TS.shardings(mesh, params, opt_state, batch, fsdp=fsdp)
+    params, opt_state = jax.device_put(params, shard[0]), jax.device_put(opt_state, shard[1])
+    oc = optim.AdamWConfig(lr=1e-5, warmup_steps=0, total_steps=SYNTHETIC_TOTAL_STEPS)
+    fn = TS.make_train_step(cfg, oc, mask, accum, TS.AugmentConfig(), 0, shard, from_table=from_table)
+    flops = flops_per_step(cfg, oc, mask, TS.AugmentConfig(), params, opt_state, batch,
+                           batch_size=batch_size, accum=accum, seed=0)
+    return fn, params, opt_state, jax.device_put(batch, shard[2]), flops
+
+
+def bench_feed(kind: str, cfg: policy.PolicyConfig, batch_size: int, accum: int, fsdp: bool, mask: Any,
+               frames: int) -> tuple[Any, Any, Any, Any, float | None]:
+    """(step fn, params, opt state, feed(step) -> the step's data arguments, FLOPs) for `bench --feed`:
+    device = one batch already on the device (the step alone); host = a batch prepared and sent from the host
+    each step, as training does with --data-on-device off; table = the frame table on the device and B
+    indices sent each step (--data-on-device on). host and table read `frames` random demo-sized frames."""
+    if kind == "device":
+        fn, params, opt_state, dev_b, flops = synthetic_step(cfg, batch_size, accum, fsdp, mask)
+        return fn, params, opt_state, lambda step: (dev_b,), flops
+    batcher = Batcher(TD.RandomFrames(frames, cfg), cfg, ActionNorm(), batch_size, 0)
+    fn, params, opt_state, dev_b, flops = synthetic_step(cfg, batch_size, accum, fsdp, mask,
+                                                         batcher.make(0), from_table=kind == "table")
+    sh = jax.tree.map(lambda x: x.sharding, dev_b)
+    table = device_table("on", batcher, sh) if kind == "table" else None
+    return fn, params, opt_state, step_feed(batcher, table, sh), flops
+
+
+def parse_barrier(spec: str | None) -> tuple[Path, int] | None:
+    """--barrier DIR:N -> (DIR, N)."""
+    if spec is None:
+        return None
+    d, sep, n = spec.rpartition(":")
+    if not sep or not d or not n.isdigit() or int(n) < 1:
+        raise SystemExit(f"train.py bench: --barrier wants DIR:N (N >= 1 processes), got {spec!r}")
+    return Path(d), int(n)
+
+
+def arrive_at_barrier(root: Path, name: str) -> Path:
+    """Mark this process as arrived at barrier `name` under `root` (also on failure, so no one waits for it)."""
+    d = root / name
+    d.mkdir(parents=True, exist_ok=True)
+    (d / f"{os.getpid()}").touch()
+    return d
+
+
+def wait_at_barrier(root: Path, n: int, name: str, timeout_s: float = 900.0) -> float:
+    """Arrive at barrier `name` under `root` and wait until `n` processes have (seconds waited)."""
+    d = arrive_at_barrier(root, name)
+    t0 = time.perf_counter()
+    while len(list(d.iterdir())) < n:
+        if time.perf_counter() - t0 > timeout_s:
+            raise SystemExit(f"train.py bench: only {len(list(d.iterdir()))} of {n} processes reached {d} "
+                             f"in {timeout_s:.0f} s")
+        time.sleep(0.05)
+    return time.perf_counter() - t0
+
+
+def time_feed(fn: Any, params: Any, opt_state: Any, feed: Any, steps: int,
+              barrier: tuple[Path, int] | None = None, name: str = "b") -> dict:
+    """Two warm-up steps (compilation), then `steps` timed ones: {compile_s, step_ms, loss[, barrier_wait_s]}.
+    With `barrier`, every process waits there after its warm-up, so that benches sharing a GPU time the same
+    seconds."""
+    total = jnp.int32(SYNTHETIC_TOTAL_STEPS)
+    rec: dict[str, Any] = {}
+    t0 = time.perf_counter()
+    for s in range(2):
+        params, opt_state, m = fn(params, opt_state, *feed(s), jnp.int32(s), total)
+    jax.block_until_ready(m)
+    rec["compile_s"] = time.perf_counter() - t0
+    if barrier:
+        rec["barrier_wait_s"] = wait_at_barrier(*barrier, name)
+    t0 = time.perf_counter()
+    for s in range(steps):
+        params, opt_state, m = fn(params, opt_state, *feed(s + 2), jnp.int32(s + 2), total)
+    jax.block_until_ready(m)
+    rec.update(step_ms=(time.perf_counter() - t0) / steps * 1e3, loss=float(m["loss"]))
+    return rec
