@@ -79,8 +79,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     r = p.add_argument_group("run")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--union-scenes", action="store_true",
-                   help="run libero_object's tasks in its union scene: one batch and one program for the suite "
-                        "instead of one per task (mjx_tasks.assets.scene_union)")
+                   help="run tasks that have a union scene in it (all of libero_object's, libero_10's 0,1,4,7 and "
+                        "2,8): one batch and one program per union instead of one per task "
+                        "(mjx_tasks.assets.scene_union)")
     r.add_argument("--max-worlds", type=int, default=None, help="worlds per batch (default 4096 on GPU, 2 on CPU)")
     r.add_argument("--contacts-per-world", type=int, default=None, metavar="N",
                    help="MJX-warp contact buffer per world, pooled over a batch (default 256 on GPU; 512 on CPU, "

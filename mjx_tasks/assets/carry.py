@@ -8,9 +8,9 @@ LIBERO asset packages (e.g. the GPU machine, whose calls carry at most 64 MiB), 
     python -m mjx_tasks.eval.carry pack --protocol libero-plus --suites libero_spatial --out .carry/refplus_spatial.tar.xz
 
 A pack holds, per task, its JSON and init states, and per scene its robot.json and compact bundle (MJB
-with the default edits): everything `LiberoEnv` reads. The raw scene XML stays behind. With `union`, a suite
-that has a union scene (mjx_tasks.assets.scene_union) travels as that scene and its description instead of
-its tasks' own scenes: what `EnvConfig(union_scene=True)` reads. With `--protocol libero-plus` (through
+with the default edits): everything `LiberoEnv` reads. The raw scene XML stays behind. With `union`, tasks
+that have a union scene (mjx_tasks.assets.scene_union) travel as that scene and its description instead of
+their own scenes: what `EnvConfig(union_scene=True)` reads. With `--protocol libero-plus` (through
 mjx_tasks.eval.carry) it also holds the imported LIBERO-Plus task table, which carries the reference's
 rewritten instructions: the pack is for your machines, never for the repository.
 """
@@ -60,15 +60,16 @@ def pack_files(suites: list[str], edits: scene.SceneEdits = scene.DEFAULT_EDITS,
     scenes: set[str] = set()
     for entry in suites:
         s, _, sel = entry.partition(":")  # "libero_object:0-2" packs only those tasks (and their scenes)
-        as_union = union and s in scene_union.UNION_SUITES
-        if as_union:
-            scenes.add(scene_union.load(s)["scene"])
-            files.append(scene_union.description_path(s))
         for t in parse_tasks(sel or None, get_suite(s)):
             spec_path = export_task(s, t)
             files += [spec_path, spec_path.with_name(f"{t:02d}_init.npy")]
-            if not as_union:
+            group = scene_union.group_of(s, t) if union else None
+            if group is None:
                 scenes.add(json.loads(spec_path.read_text())["scene"])
+            else:       # the task's union scene and its description instead of its own scene
+                scenes.add(scene_union.load(group)["scene"])
+                if scene_union.description_path(group) not in files:
+                    files.append(scene_union.description_path(group))
     sizes = {}
     for sid in sorted(scenes):
         e = (scene_edits or {}).get(sid, edits)
@@ -124,8 +125,8 @@ def main(argv: list[str] | None = None, axes_edits: Callable[[str], dict] | None
                             "perturbations.cells.env_requirements; run it as python -m mjx_tasks.eval.carry) "
                             "instead of the default ones")
     which.add_argument("--union", action="store_true",
-                       help="a suite that has a union scene (libero_object) as that one scene, for "
-                            "EnvConfig(union_scene=True), instead of its tasks' own scenes")
+                       help="tasks that have a union scene (libero_object's, libero_10's 0,1,4,7 and 2,8) as "
+                            "that scene, for EnvConfig(union_scene=True), instead of their own scenes")
     pk = sub.add_parser("pack", parents=[which])
     pk.add_argument("--out", required=True, type=Path)
     pk.add_argument("--protocol", default="bands", choices=["bands", "libero-plus"],

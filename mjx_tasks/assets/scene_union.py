@@ -1,8 +1,12 @@
-"""A union scene: one model for all tasks of a suite whose scenes differ only in their free objects.
+"""A union scene: one model for tasks of a suite whose scenes differ only in their free objects.
 
 libero_object has one scene per task: the same floor, walls, robot and basket, and 7 of 11 grocery
-objects. `build(suite)` merges the exported scenes into one MJCF holding every object of every task, so
-the suite's tasks share one bundle, one batch and one compiled program (`EnvConfig(union_scene=True)`).
+objects. `build(name)` merges the exported scenes into one MJCF holding every object of every task, so
+the tasks share one bundle, one batch and one compiled program (`EnvConfig(union_scene=True)`).
+A union covers a whole suite (libero_object: its name is the suite's) or a group of its tasks
+(`UNION_GROUPS`; libero_10's living-room tasks 0, 1, 4, 7 and its two stove tasks 2, 8, as `plan` found:
+its other tasks differ in their fixtures or in where a goal's region sits, and keep their own scenes).
+Names: `union_name(suite, tasks)`, e.g. "libero_10-0-1-4-7"; `group_of(suite, task)` finds a task's union.
 
 Parking: in a task's worlds the objects it does not use float at their `qpos0`, outside the room behind
 the front wall (no camera inside the room sees through it) and far from each other, with gravity
@@ -26,7 +30,8 @@ joint's values to the union's addresses (by joint name) and leaves the others at
 The union's description (`unions/<suite>.json` in the scene cache) records, per task, its own layout and
 those constants, so nothing but the union bundle is needed at run time.
 
-    python -m mjx_tasks.assets.scene_union --suites libero_object     # or on first use by the env
+    python -m mjx_tasks.assets.scene_union --suites libero_object,libero_10   # or on first use by the env
+    python -m mjx_tasks.assets.scene_union --plan --suites libero_10          # which tasks could share one
 """
 from __future__ import annotations
 
@@ -44,15 +49,57 @@ from mjx_tasks.assets import export, paths, scene
 from mjx_tasks.assets.suites import get_suite, parse_tasks
 
 UNION_VERSION = 1
-UNION_SUITES = ("libero_object",)   # suites whose tasks differ only in their free objects
+# Suites with union scenes and the task groups that share one (None: all the suite's tasks). The groups are
+# what `plan` finds; a test checks that they still hold.
+UNION_GROUPS: dict[str, tuple[tuple[int, ...] | None, ...]] = {
+    "libero_object": (None,),
+    "libero_10": ((0, 1, 4, 7), (2, 8)),
+}
+UNION_SUITES = tuple(UNION_GROUPS)
 # Parked poses: behind the front wall (x = 3.0) of the LIBERO floor scenes, 0.5 m apart, 1 m up.
 PARK_X, PARK_Y0, PARK_DY, PARK_Z = 3.5, -2.5, 0.5, 1.0
 MARKER = "effvla_union"   # a custom text element of the union model; its data names the suite
 _ASSET_REFS = ("mesh", "material", "texture", "hfield")
 
 
-def description_path(suite: str) -> Path:
-    return paths.libero_root() / "unions" / f"{suite}.json"
+def union_name(suite: str, tasks: tuple[int, ...] | None) -> str:
+    """A union's name: the suite's for a whole-suite union, else the suite and its tasks ("libero_10-0-1-4-7")."""
+    return suite if tasks is None else "-".join([suite, *map(str, tasks)])
+
+
+def union_names(suite: str | None = None) -> list[str]:
+    """The unions of `suite` (of every suite with one when None)."""
+    suites = UNION_SUITES if suite is None else ((suite,) if suite in UNION_GROUPS else ())
+    return [union_name(s, g) for s in suites for g in UNION_GROUPS[s]]
+
+
+def parse_name(name: str) -> tuple[str, tuple[int, ...] | None]:
+    """(suite, tasks or None for all) of a union name; a ValueError names the unions there are."""
+    for suite in UNION_SUITES:
+        for group in UNION_GROUPS[suite]:
+            if union_name(suite, group) == name:
+                return suite, group
+    raise ValueError(f"no union scene {name!r}; there are: {', '.join(union_names())}")
+
+
+def group_of(suite: str, task: int) -> str | None:
+    """The name of the union that holds `task` of `suite`, or None where it keeps its own scene."""
+    for group in UNION_GROUPS.get(suite, ()):
+        if group is None or int(task) in group:
+            return union_name(suite, group)
+    return None
+
+
+def task_scene(suite: str, task: int, union: bool) -> str:
+    """The scene id a world of `task` runs in: its union's when `union` and it has one, else its own."""
+    name = group_of(suite, task) if union else None
+    if name is not None:
+        return load(name)["scene"]
+    return json.loads(export.export_task(suite, int(task)).read_text())["scene"]
+
+
+def description_path(name: str) -> Path:
+    return paths.libero_root() / "unions" / f"{name}.json"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -144,9 +191,10 @@ def _goal_supports(specs: list[dict], bodies: dict[str, ET.Element]) -> list[str
     return list(dict.fromkeys(o for o in out if o in bodies))
 
 
-def union_xml(specs: list[dict], xmls: list[str]) -> tuple[str, list[str], list[str]]:
-    """(union MJCF, object order, names of sites whose pose differs between tasks). Raises where the
-    scenes differ in anything but their objects and sites no goal uses."""
+def union_xml(specs: list[dict], xmls: list[str], marker: str | None = None) -> tuple[str, list[str], list[str]]:
+    """(union MJCF marked with the union's name `marker` (default the suite's), object order, names of sites
+    whose pose differs between tasks). Raises where the scenes differ in anything but their objects and sites
+    no goal uses."""
     roots = [ET.fromstring(x) for x in xmls]
     base_rest, base_sites = _without_objects(roots[0], specs[0]["objects"])
     differing: set[str] = set()
@@ -192,7 +240,7 @@ def union_xml(specs: list[dict], xmls: list[str]) -> tuple[str, list[str], list[
     custom = root.find("custom")
     if custom is None:
         custom = ET.SubElement(root, "custom")
-    ET.SubElement(custom, "text", name=MARKER, data=specs[0]["suite"])
+    ET.SubElement(custom, "text", name=MARKER, data=marker or specs[0]["suite"])
     return ET.tostring(root, encoding="unicode"), order, sorted(differing)
 
 
@@ -232,34 +280,36 @@ def own_layout(m: mujoco.MjModel) -> dict[str, Any]:
 # Build and load
 # ---------------------------------------------------------------------------------------------
 
-def _task_specs(suite: str) -> list[dict]:
-    """Every task JSON of the suite, exporting the missing ones."""
-    return [json.loads(export.export_task(suite, t).read_text()) for t in parse_tasks(None, get_suite(suite))]
+def _task_specs(suite: str, tasks: tuple[int, ...] | None = None) -> list[dict]:
+    """The task JSONs of the suite (`tasks`, default all), exporting the missing ones."""
+    tasks = parse_tasks(None, get_suite(suite)) if tasks is None else tasks
+    return [json.loads(export.export_task(suite, t).read_text()) for t in tasks]
 
 
-def build(suite: str, force: bool = False) -> dict[str, Any]:
-    """Write the suite's union scene (scenes/<id>/scene.xml, robot.json) and its description
-    (unions/<suite>.json) into the scene cache, exporting missing tasks first; returns the description.
+def build(name: str, force: bool = False) -> dict[str, Any]:
+    """Write the union scene `name` (scenes/<id>/scene.xml, robot.json) and its description
+    (unions/<name>.json) into the scene cache, exporting missing tasks first; returns the description.
     Reads every task's own scene once (its bundle, else its raw XML: a few seconds each)."""
-    out = description_path(suite)
+    suite, group = parse_name(name)
+    out = description_path(name)
     if out.exists() and not force:
         info = json.loads(out.read_text())
         if info.get("version") == UNION_VERSION:
             return info
-    specs = _task_specs(suite)
+    specs = _task_specs(suite, group)
     sids = [s["scene"] for s in specs]
     xmls = [(paths.scene_dir() / sid / "scene.xml").read_text() for sid in sids]
     robots = {(paths.scene_dir() / sid / "robot.json").read_text() for sid in set(sids)}
     if len(robots) != 1:
-        raise ValueError(f"the tasks of {suite} have {len(robots)} different robot specs: no union scene")
-    xml, order, differing = union_xml(specs, xmls)
+        raise ValueError(f"the tasks of {name} have {len(robots)} different robot specs: no union scene")
+    xml, order, differing = union_xml(specs, xmls, name)
     uid = "union_" + export.scene_id(xml).removeprefix("scene_")
     udir = paths.scene_dir() / uid
     udir.mkdir(parents=True, exist_ok=True)
     paths.write_atomic(udir / "scene.xml", xml)
     paths.write_atomic(udir / "robot.json", robots.pop())
     layouts = {sid: own_layout(_own_model(sid)) for sid in dict.fromkeys(sids)}
-    info = {"version": UNION_VERSION, "suite": suite, "scene": uid, "objects": order,
+    info = {"version": UNION_VERSION, "suite": suite, "name": name, "scene": uid, "objects": order,
             "sites_differing": differing,   # LIBERO placement regions, placed as in the first task
             "tasks": {str(s["index"]): {"scene": s["scene"], "objects": [o for o in s["objects"] if o in order],
                                         **layouts[s["scene"]]} for s in specs}}
@@ -268,16 +318,16 @@ def build(suite: str, force: bool = False) -> dict[str, Any]:
     return info
 
 
-def load(suite: str) -> dict[str, Any]:
-    """The suite's union description, built on first use (needs the exported scenes and their assets)."""
-    if suite not in UNION_SUITES:
-        raise ValueError(f"{suite} has no union scene; suites with one: {', '.join(UNION_SUITES)}")
-    p = description_path(suite)
+def load(name: str) -> dict[str, Any]:
+    """The description of union `name` (a suite's name for its whole-suite union), built on first use (needs
+    the exported scenes and their assets)."""
+    suite, _ = parse_name(name)
+    p = description_path(name)
     if p.exists():
         info = json.loads(p.read_text())
         if info.get("version") == UNION_VERSION and not _stale(suite, info):
             return info
-    return build(suite, force=True)
+    return build(name, force=True)
 
 
 def _stale(suite: str, info: dict) -> bool:
@@ -289,8 +339,8 @@ def _stale(suite: str, info: dict) -> bool:
     return False
 
 
-def union_suite(m: mujoco.MjModel) -> str | None:
-    """The suite whose union scene `m` is (its marker), or None for a task's own scene."""
+def union_of_model(m: mujoco.MjModel) -> str | None:
+    """The name of the union scene `m` is (its marker), or None for a task's own scene."""
     i = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TEXT, MARKER)
     if i < 0:
         return None
@@ -396,9 +446,14 @@ def main(argv: list[str] | None = None) -> None:
                     print(f"    not with {other}: {why}")
         return
     for suite in a.suites.split(","):
-        info = build(suite, force=a.force)
-        scene.load_model(info["scene"])   # builds the bundle
-        print(f"{suite}: {info['scene']} with {len(info['objects'])} objects for {len(info['tasks'])} tasks")
+        names = union_names(suite)
+        if not names:
+            p.error(f"{suite} has no union scene; suites with one: {', '.join(UNION_SUITES)}")
+        for name in names:
+            info = build(name, force=a.force)
+            scene.load_model(info["scene"])   # builds the bundle
+            print(f"{name}: {info['scene']} with {len(info['objects'])} objects for tasks "
+                  f"{', '.join(info['tasks'])}")
 
 
 if __name__ == "__main__":

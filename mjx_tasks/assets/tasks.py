@@ -44,12 +44,12 @@ def own_state_width(suite: str, index: int) -> int:
 def states_in_model(states: np.ndarray, suite: str, index: int, m: mujoco.MjModel) -> np.ndarray:
     """States [N, 1 + nq + nv] in the task's own scene's layout, moved to the layout of `m` as `init_states`
     moves the stored ones."""
-    union = scene_union.union_suite(m)
+    union = scene_union.union_of_model(m)
     if union is None:
         return scene_distractors.pad_states(states, m)
-    if union != suite:
-        raise ValueError(f"the model is the union scene of {union}, not of {suite}")
-    return scene_union.map_states(states, scene_union.load(suite), index, m)
+    if scene_union.group_of(suite, index) != union:
+        raise ValueError(f"the model is the union scene {union}, which does not hold {suite} task {index}")
+    return scene_union.map_states(states, scene_union.load(union), index, m)
 
 
 @dataclass(frozen=True, eq=False)
@@ -66,10 +66,10 @@ class SceneInfo:
 
 def scene_info_from_cache(suite: str, tasks: tuple[int, ...], edits=None, union: bool = False) -> SceneInfo:
     """The same SceneInfo straight from the scene cache (task JSONs + bundle), without building an MJX env:
-    for drawing and inspecting perturbations on the host (tools, tests). `union`: the suite's union scene."""
+    for drawing and inspecting perturbations on the host (tools, tests). `union`: the tasks' union scene."""
     tasks = tuple(int(t) for t in tasks)
     specs = tuple(json.loads((paths.task_dir(suite) / f"{t:02d}.json").read_text()) for t in tasks)
-    scenes = {scene_union.load(suite)["scene"]} if union else {s["scene"] for s in specs}
+    scenes = {scene_union.task_scene(suite, t, union) for t in tasks}
     if len(scenes) != 1:
         raise ValueError(f"tasks {tasks} of {suite} use {len(scenes)} scenes; a SceneInfo describes one")
     sid = scenes.pop()

@@ -59,7 +59,7 @@ class EngineConfig:
     prefetch: bool = True                # build + compile the next batch while the current one runs
     process_id: int = 0                  # this process of a multi-process run (jax.distributed) ...
     num_processes: int = 1               # ... of this many: each runs its share of the unfinished cells
-    union_scenes: bool = False           # suites with a union scene (libero_object) run as one scene
+    union_scenes: bool = False           # tasks with a union scene (mjx_tasks.assets.scene_union) run in it
     contacts_per_world: int | None = None   # EnvConfig.contacts_per_world (None: its default)
 
 
@@ -72,7 +72,7 @@ def _scene_of(suite: str, task: int) -> str:
 
 
 def _union_scene_of(suite: str, task: int) -> str:
-    return scene_union.load(suite)["scene"] if suite in scene_union.UNION_SUITES else _scene_of(suite, task)
+    return scene_union.task_scene(suite, task, union=True)
 
 
 def merge_worlds(acc: Perturbation, tree: Perturbation, mask: np.ndarray) -> Perturbation:
@@ -138,10 +138,9 @@ class SceneRuntime:
 def build_scene(cfg: EngineConfig, suite: str, scene_tasks: tuple[int, ...], worlds_per_device: int,
                 axes: list[str], policy_factory: PolicyFactory) -> SceneRuntime:
     req = pcells.env_requirements(axes, cfg.modes) if axes else {"edits": {}, "render": {}, "image_transform": None}
-    union = cfg.union_scenes and suite in scene_union.UNION_SUITES
     sizes = {} if cfg.contacts_per_world is None else {"contacts_per_world": cfg.contacts_per_world}
     env = LiberoEnv(EnvConfig(suite=suite, tasks=scene_tasks, edits=scene.SceneEdits(**req["edits"]),
-                              union_scene=union, **sizes), num_worlds=worlds_per_device)
+                              union_scene=cfg.union_scenes, **sizes), num_worlds=worlds_per_device)
     policy = policy_factory(env)
     render = None
     if policy.needs_images or cfg.record:

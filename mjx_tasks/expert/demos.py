@@ -24,7 +24,6 @@ from mjx_tasks.assets import scene_union
 from mjx_tasks.assets.demo_format import DemoError, Episode, ShardWriter
 from mjx_tasks.assets.progress import Progress
 from mjx_tasks.assets.suites import EVAL_SUITES, get_suite, parse_tasks
-from mjx_tasks.assets.tasks import load_task
 from mjx_tasks.expert import expert
 from mjx_tasks.sim import obs_format
 from mjx_tasks.sim.batched import BatchedEnv, RenderConfig
@@ -49,18 +48,12 @@ def proprio_vector(obs: dict[str, jax.Array]) -> jax.Array:
 
 # ----------------------------------------------------------------------------- generation
 
-def _uses_union(suite: str, union_scenes: bool) -> bool:
-    return union_scenes and suite in scene_union.UNION_SUITES
-
-
 def _scene_groups(suite: str, tasks: list[int], union_scenes: bool = False) -> list[list[int]]:
-    """Tasks that share one env (one batch, one compiled program): those of one scene, or all of a suite
-    that has a union scene when `union_scenes`."""
-    if _uses_union(suite, union_scenes):
-        return [list(tasks)]
+    """Tasks that share one env (one batch, one compiled program): those of one scene, where `union_scenes`
+    the union scene of their group (mjx_tasks.assets.scene_union: all of libero_object, some of libero_10)."""
     groups: dict[str, list[int]] = {}
     for t in tasks:
-        groups.setdefault(load_task(suite, t)["scene"], []).append(t)
+        groups.setdefault(scene_union.task_scene(suite, t, union_scenes), []).append(t)
     return list(groups.values())
 
 
@@ -89,14 +82,13 @@ def make_block_fn(benv, spec, block: int):
 def generate(suite: str, tasks: list[int], episodes: int, writer: ShardWriter, *, worlds: int = 64,
              max_steps: int | None = None, seed: int = 0, keep_failed: bool = False,
              show_progress: bool = True, union_scenes: bool = False) -> None:
-    """Run the expert on `episodes` init states of each task (batched by scene; `union_scenes`: a suite
-    with a union scene, libero_object, in one batch) and feed the writer."""
+    """Run the expert on `episodes` init states of each task (batched by scene; `union_scenes`: the tasks of
+    a union scene in one batch) and feed the writer."""
     K = writer.image_every
-    union = _uses_union(suite, union_scenes)
     for group in _scene_groups(suite, tasks, union_scenes):
         jobs = [(pos, i) for pos in range(len(group)) for i in range(episodes)]
         n = min(worlds, len(jobs))
-        env = LiberoEnv(EnvConfig(suite=suite, tasks=tuple(group), union_scene=union), num_worlds=n)
+        env = LiberoEnv(EnvConfig(suite=suite, tasks=tuple(group), union_scene=union_scenes), num_worlds=n)
         if episodes > env.num_init_states:
             raise DemoError(f"--episodes {episodes} > the {env.num_init_states} fixed init states per task of {suite}")
         benv = BatchedEnv(env, RenderConfig(cameras=writer.cameras, resolution=writer.image_size))

@@ -127,13 +127,15 @@ class LiberoEnv:
         parse_tasks(",".join(map(str, task_ids)), suite)  # validates the indices
         self.task_ids = tuple(task_ids)
         self.specs = [load_task(config.suite, t) for t in task_ids]
-        union = scene_union.load(config.suite) if config.union_scene else None
-        scenes = {union["scene"]} if union else {s["scene"] for s in self.specs}
+        # union_scene: tasks of a union (mjx_tasks.assets.scene_union) run in its scene, the others in their own.
+        scenes = {scene_union.task_scene(config.suite, t, config.union_scene) for t in task_ids}
         if len(scenes) != 1:
             raise ValueError(f"tasks {task_ids} of {config.suite} use {len(scenes)} different scenes; an env holds "
                              "one scene (libero_spatial and libero_goal share one across the suite, libero_object "
                              "and libero_10 have one per task; EnvConfig(union_scene=True) puts libero_object's "
-                             "in one)")
+                             "in one, and libero_10's tasks 0, 1, 4, 7 and 2, 8 in one each)")
+        group = scene_union.group_of(config.suite, task_ids[0]) if config.union_scene else None
+        union = scene_union.load(group) if group else None
         self.scene_id = scenes.pop()
         self.mj_model = scene.load_model(self.scene_id, config.edits)
         self.robot = scene.robot_spec(self.scene_id)

@@ -1,4 +1,6 @@
-"""libero_object's union scene (mjx_tasks.assets.scene_union) against each task's own scene, on CPU MuJoCo.
+"""The union scenes (mjx_tasks.assets.scene_union) against each task's own scene, on CPU MuJoCo: libero_object's
+(all ten tasks) in full, libero_10's two task groups for what their tasks name and how their states map (their
+physics: tests/expert/test_union_expert.py).
 
 Built from the exported scenes on first use (~10 s with the tasks' bundles built). Checked: every name a
 task's goal and fixtures use resolves; the stored init states map onto the union by joint name; the parked
@@ -49,7 +51,7 @@ def _parked_bodies(m: mujoco.MjModel, info: dict, task: int) -> list[int]:
 
 def test_union_holds_every_task(union):
     info, m = union
-    assert scene_union.union_suite(m) == SUITE and m.opt.jacobian == mujoco.mjtJacobian.mjJAC_SPARSE
+    assert scene_union.union_of_model(m) == SUITE and m.opt.jacobian == mujoco.mjtJacobian.mjJAC_SPARSE
     objects = sorted({o for t in TASKS for o in _spec(t)["objects"]})
     assert sorted(info["objects"]) == objects and info["objects"][-1] == "basket_1"   # the goals' container last
     for t in TASKS:
@@ -189,9 +191,83 @@ def test_plan_groups_the_tasks_that_can_share_a_scene():
     groups = scene_union.plan("libero_10")
     assert [g["tasks"] for g in groups] == [[0, 1, 4, 7], [2, 8], [3], [5], [6], [9]]
     assert [g["own_scenes"] for g in groups] == [3, 2, 1, 1, 1, 1]
+    assert [tuple(g["tasks"]) for g in groups if len(g["tasks"]) > 1] == list(scene_union.UNION_GROUPS["libero_10"])
     by_first = {g["tasks"][0]: g["not_joined"] for g in groups}
     assert "flat_stove_1" in by_first[2]["the group of task 0"]
     assert "living_room_table_plate_right_region" in by_first[6]["the group of task 0"]
     assert "microwave_1_main" in by_first[9]["the group of task 0"]
     if (paths.task_dir(SUITE) / "09.json").exists():
         assert [g["tasks"] for g in scene_union.plan(SUITE)] == [list(TASKS)]
+
+
+def test_union_names_say_which_tasks_share_a_scene():
+    assert scene_union.union_names() == ["libero_object", "libero_10-0-1-4-7", "libero_10-2-8"]
+    assert scene_union.union_names("libero_10") == ["libero_10-0-1-4-7", "libero_10-2-8"]
+    assert scene_union.union_names("libero_spatial") == []
+    assert [scene_union.group_of("libero_10", t) for t in range(10)] == [
+        "libero_10-0-1-4-7", "libero_10-0-1-4-7", "libero_10-2-8", None, "libero_10-0-1-4-7", None, None,
+        "libero_10-0-1-4-7", "libero_10-2-8", None]
+    assert scene_union.group_of("libero_object", 9) == "libero_object"
+    assert scene_union.group_of("libero_goal", 0) is None
+    assert scene_union.parse_name("libero_10-2-8") == ("libero_10", (2, 8))
+    assert scene_union.parse_name("libero_object") == ("libero_object", None)
+    for bad in ("libero_10", "libero_10-2", "libero_spatial"):
+        with pytest.raises(ValueError, match=f"no union scene '{bad}'; there are: libero_object, libero_10-0-1-4-7"):
+            scene_union.load(bad)
+
+
+L10 = "libero_10"
+
+
+@pytest.fixture(scope="module")
+def l10_unions():
+    if not (paths.task_dir(L10) / "09.json").exists():
+        pytest.skip(f"{L10} not exported")
+    return {name: (scene_union.load(name), scene.load_model(scene_union.load(name)["scene"]))
+            for name in scene_union.union_names(L10)}
+
+
+def test_libero_10_unions_hold_their_tasks(l10_unions):
+    for name, (info, m) in l10_unions.items():
+        _, group = scene_union.parse_name(name)
+        assert scene_union.union_of_model(m) == name and sorted(map(int, info["tasks"])) == sorted(group)
+        specs = {t: json.loads((paths.task_dir(L10) / f"{t:02d}.json").read_text()) for t in group}
+        assert sorted(info["objects"]) == sorted({o for s in specs.values() for o in s["objects"]})
+        supports = [p.get("support", "").removesuffix("_main") for s in specs.values() for p in s["predicates"]]
+        if "basket_1_contain_region" in {p.get("site") for s in specs.values() for p in s["predicates"]}:
+            supports.append("basket_1")
+        supports = [o for o in supports if o in info["objects"]]
+        assert set(info["objects"][len(info["objects"]) - len(set(supports)):]) == set(supports)   # goals' holders last
+        for t, spec in specs.items():
+            for p in spec["predicates"]:
+                for key, kind in (("item", B), ("support", B), ("site", mujoco.mjtObj.mjOBJ_SITE)):
+                    if key in p:
+                        assert mujoco.mj_name2id(m, kind, p[key]) >= 0, f"task {t}: {p[key]} not in {name}"
+                for j in p.get("joints", ()):
+                    assert mujoco.mj_name2id(m, J, j["joint"]) >= 0, f"task {t}: joint {j['joint']} not in {name}"
+            for body in list(spec["fixture_poses"]) + [f"{o}_main" for o in spec["objects"]]:
+                assert mujoco.mj_name2id(m, B, body) >= 0, f"task {t}: body {body} not in {name}"
+            # the task's own scene's joints all map; every other object is parked, at qpos0, at rest
+            own = scene.load_model(spec["scene"])
+            raw = np.load(paths.task_dir(L10) / f"{t:02d}_init.npy")[:3]
+            mapped = init_states(L10, t, m)[:3]
+            qo, qu = joint_addresses(own, m)
+            np.testing.assert_array_equal(mapped[:, 1 + qu], raw[:, 1 + qo])
+            for b in _parked_bodies(m, info, t):
+                qa = m.jnt_qposadr[m.body_jntadr[b]]
+                np.testing.assert_array_equal(mapped[:, 1 + qa:1 + qa + 7], np.broadcast_to(m.qpos0[qa:qa + 7], (3, 7)))
+    # a task's states go only into its own union
+    (_, m_basket), (_, m_stove) = l10_unions.values()
+    with pytest.raises(ValueError, match="union scene libero_10-2-8, which does not hold libero_10 task 0"):
+        init_states(L10, 0, m_stove)
+
+
+def test_a_libero_10_union_pack_holds_two_unions_and_four_own_scenes(l10_unions):
+    from mjx_tasks.assets import carry
+
+    files, sizes = carry.pack_files([L10], union=True)
+    names = {str(f.relative_to(paths.cache_root())) for f in files}
+    own = {json.loads((paths.task_dir(L10) / f"{t:02d}.json").read_text())["scene"] for t in (3, 5, 6, 9)}
+    assert set(sizes) == {info["scene"] for info, _ in l10_unions.values()} | own
+    assert {f"libero/unions/{n}.json" for n in l10_unions} <= names
+    assert len(carry.pack_files([L10])[1]) == 9                       # without: the suite's nine own scenes

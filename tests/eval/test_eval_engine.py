@@ -160,6 +160,11 @@ def test_union_scenes_run_libero_object_tasks_in_one_batch(tmp_path):
     per_task = engine._batches(engine.EngineConfig(cells=cells), {}, 8)
     union = engine._batches(engine.EngineConfig(cells=cells, union_scenes=True), {}, 8)
     assert len(per_task) == 3 and len(union) == 1 and union[0].scene_tasks == (0, 1, 2)
+    # libero_10: nine own scenes; its two unions take six tasks, the other four keep their scenes
+    cells10 = grid.make_cells(["libero_10"], ["none"], [0], 10)
+    assert len(engine._batches(engine.EngineConfig(cells=cells10), {}, 64)) == 9
+    union10 = engine._batches(engine.EngineConfig(cells=cells10, union_scenes=True), {}, 64)
+    assert sorted(b.scene_tasks for b in union10) == [(0, 1, 4, 7), (2, 8), (3,), (5,), (6,), (9,)]
     args = ["--suites", "libero_object", "--tasks", "0,1", "--axes", "none", "--episodes", "1", "--max-steps", "4",
             "--max-worlds", "2", "--policy", "random", "--quiet", "--union-scenes", "--runs-dir", str(tmp_path),
             "--name", "union"]

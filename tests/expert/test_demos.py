@@ -133,6 +133,8 @@ def test_union_scenes_generate_libero_object_in_one_batch(tmp_path, monkeypatch)
     assert demos._scene_groups("libero_object", [0, 1]) == [[0], [1]]
     assert demos._scene_groups("libero_object", [0, 1], union_scenes=True) == [[0, 1]]
     assert demos._scene_groups("libero_spatial", [0, 1], union_scenes=True) == [[0, 1]]
+    assert demos._scene_groups("libero_10", list(range(10)), union_scenes=True) == [
+        [0, 1, 4, 7], [2, 8], [3], [5], [6], [9]]
     built = []
     real = demos.LiberoEnv
 

@@ -93,6 +93,31 @@ def test_union_world_matches_the_task_own_scene_env(object_union_env, union_run)
         print(f"libero_object task 1, {when}: union world vs own-scene env {dev:.2e}")
 
 
-def test_union_scene_only_for_suites_that_have_one():
-    with pytest.raises(ValueError, match="no union scene"):
-        LiberoEnv(EnvConfig(suite="libero_spatial", tasks=(0,), union_scene=True))
+def test_union_scene_leaves_tasks_without_one_in_their_own_scene():
+    from mjx_tasks.assets.tasks import load_task
+
+    assert scene_union.task_scene("libero_spatial", 0, union=True) == load_task("libero_spatial", 0)["scene"]
+    assert scene_union.task_scene("libero_10", 3, union=True) == load_task("libero_10", 3)["scene"]
+    assert scene_union.task_scene("libero_10", 8, union=True) == scene_union.load("libero_10-2-8")["scene"]
+    assert scene_union.task_scene("libero_10", 8, union=False) == load_task("libero_10", 8)["scene"]
+
+
+def test_libero_10_tasks_share_their_group_s_union():
+    """libero_10's stove tasks 2 and 8 in one env (their union), each world parking the other task's objects;
+    a task outside the unions keeps its own scene; tasks of two different scenes are refused."""
+    from mjx_tasks.assets.tasks import load_task
+
+    env = LiberoEnv(EnvConfig(suite="libero_10", tasks=(2, 8), union_scene=True), num_worlds=2)
+    info = scene_union.load("libero_10-2-8")
+    assert env.scene_id == info["scene"] and scene_union.union_of_model(env.mj_model) == "libero_10-2-8"
+    m = env.mj_model
+    for w, t in enumerate((2, 8)):
+        free = {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b).removesuffix("_main")
+                for b in np.flatnonzero(env._task_fields["body_gravcomp"][w] == 0) if m.body_jntadr[b] >= 0
+                and m.jnt_type[m.body_jntadr[b]] == mujoco.mjtJoint.mjJNT_FREE}
+        assert free == set(load_task("libero_10", t)["objects"]) & set(info["objects"])
+    assert env.init_states.shape == (2, 50, 1 + m.nq + m.nv)
+    own = LiberoEnv(EnvConfig(suite="libero_10", tasks=(3,), union_scene=True), num_worlds=1)
+    assert own.scene_id == load_task("libero_10", 3)["scene"] and not own._task_fields
+    with pytest.raises(ValueError, match=r"tasks \[0, 2\] of libero_10 use 2 different scenes"):
+        LiberoEnv(EnvConfig(suite="libero_10", tasks=(0, 2), union_scene=True), num_worlds=1)
