@@ -596,7 +596,9 @@ def record_success(argv: list[str]) -> dict:
     """Join a trained checkpoint's meta with an eval summary into one policy_success.jsonl record."""
     p = argparse.ArgumentParser(prog="train.py record-success")
     p.add_argument("--ckpt", required=True, help="the evaluated checkpoint (RUN/final)")
-    p.add_argument("--summary", required=True, help="eval.py --out JSON of one suite")
+    p.add_argument("--summary", required=True,
+                   help="eval.py --out JSON of one suite, a LIBERO-Plus grid, or a --protocol libero-plus run "
+                        "(recorded once every planned reference task has run)")
     p.add_argument("--suite", required=True)
     p.add_argument("--out", default="bench/results/policy_success.jsonl")
     p.add_argument("--expect-episodes", type=int, default=None,
@@ -604,18 +606,26 @@ def record_success(argv: list[str]) -> dict:
     a = p.parse_args(argv)
     _, cfg, meta = checkpoint.load(a.ckpt)
     summ = json.loads(Path(a.summary).read_text())
-    if a.expect_episodes and summ["episodes"] < a.expect_episodes:
-        print(f"[record-success] {a.summary}: {summ['episodes']} of {a.expect_episodes} episodes so far; "
+    reference = summ.get("protocol") == "libero-plus"      # one episode per reference task, pooled by task count
+    episodes = summ["tasks"] if reference else summ["episodes"]
+    expect = summ["tasks_planned"] if reference else a.expect_episodes
+    if expect and episodes < expect:
+        print(f"[record-success] {a.summary}: {episodes} of {expect} {'tasks' if reference else 'episodes'} so far; "
               "run the eval again to finish it (nothing recorded)", file=sys.stderr)
         return {}
-    rec = {"substrate": cfg.substrate, "scale": cfg.scale, "suite": a.suite, "episodes": summ["episodes"],
-           "success_rate": summ["success_rate"], "se": summ.get("se"),
+    p_hat = summ["success_rate"]
+    rec = {"substrate": cfg.substrate, "scale": cfg.scale, "suite": a.suite, "episodes": episodes,
+           "success_rate": p_hat,
+           "se": summ.get("se", math.sqrt(p_hat * (1 - p_hat) / episodes) if reference and episodes else None),
            "train_minutes": meta.get("train_minutes"), "train_steps": meta.get("step"),
            "batch": meta.get("train", {}).get("batch"), "data": meta.get("train", {}).get("data"),
            "seed": meta.get("train", {}).get("seed"), "backbone": meta.get("backbone"),
            "device": jax.devices()[0].device_kind, "ckpt": str(a.ckpt), "eval_run": summ.get("run_dir"),
            "date": time.strftime("%Y-%m-%d"), "git_commit": paths.git_commit(),
            "command": summ.get("command"), "train_command": meta.get("command")}
+    if reference:
+        rec.update(protocol="libero-plus", ref_suites=summ["suites"], by_axis=summ["by_axis"],
+                   by_axis_tasks=summ["by_axis_tasks"])
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     with open(a.out, "a") as f:
         f.write(json.dumps(rec) + "\n")

@@ -371,18 +371,24 @@ def render_readme_substrates(rows: Rows | None, latency_rows: Rows, name: str = 
     COMPARISON_DATA, in the paper's order, beside the paper's l/l/l numbers (RESULTS.md has every row)."""
     groups = {k: v for k, v in group_success(rows or [], name).items() if k[1] == "sim" and k[2] == COMPARISON_DATA}
     best = best_latency(latency_rows)
-    header = ["substrate (`sim`)", "libero_spatial %", "libero_object %", "LIBERO-Plus %", "steps", "ms / chunk",
+    # the reference protocol's column (eval.py --protocol libero-plus, pooled by task count) once a row has one
+    has_ref = any(suite_of(r) == "libero-plus" for recs in groups.values() for _, r in recs)
+    header = ["substrate (`sim`)", "libero_spatial %", "libero_object %", "LIBERO-Plus %",
+              *(["LIBERO-Plus ref. protocol %"] if has_ref else []), "steps", "ms / chunk",
               "paper: LIBERO-Plus % / ms (l/l/l)"]
     table = []
     for key in sorted(groups, key=row_order):
         recs = [r for _, r in groups[key]]
         plus = [r for r in recs if suite_of(r).startswith("plus:")]
         plus_suites = sorted({suite_of(r)[len("plus:"):].removeprefix("libero_") for r in plus})
+        ref = [r for r in recs if suite_of(r) == "libero-plus"]
+        ref_suites = sorted({s.removeprefix("libero_") for r in ref for s in r.get("ref_suites") or ()})
         lat = min((r["mean_ms"] for _, r in best.get(key[:2], {}).values()), default=None)
         cell = paper.CELLS.get((key[0], "l/l/l"))
         table.append([key[0], short_cell([r for r in recs if suite_of(r) == "libero_spatial"]),
                       short_cell([r for r in recs if suite_of(r) == "libero_object"]),
                       short_cell(plus) + (f" ({', '.join(plus_suites)})" if plus else ""),
+                      *([short_cell(ref) + (f" ({', '.join(ref_suites)})" if ref_suites else "")] if has_ref else []),
                       ", ".join(sorted({format_value(r.get("train_steps")) for r in recs})),
                       "-" if lat is None else f"{lat:.2f}",
                       "-" if cell is None else f"{cell.plus_pct:.1f} / {paper.latency_text(cell)}"])

@@ -7,6 +7,7 @@
 #   bash bench/train_session.sh train:effvla:resume        #   SESSION_MINUTES (8.5; empty: one invocation)
 #   bash bench/train_session.sh eval:effvla:libero_spatial # 500 episodes of RUN/final, policy_success.jsonl
 #   bash bench/train_session.sh plus:effvla:libero_spatial # the LIBERO-Plus grid of RUN/final (needs the --axes all pack)
+#   bash bench/train_session.sh refplus:effvla:libero_spatial # RUN/final on the reference's task list (--protocol libero-plus)
 #   bash bench/train_session.sh backbone:oft:libero_goal   # a backbone for --backbone, in bf16 parts to fetch
 #   bash bench/train_session.sh gpu:refplus:libero_spatial # any bench/gpu_session.sh part, in the same chain
 #   bash bench/train_session.sh bench:sim      (also bench:sim:vocab, :others, bench:lll, bench:lll:big, bench:lll:A)
@@ -145,6 +146,20 @@ for part in "$@"; do
       cp "$WORK/$name.json" "$RESULTS/" && cp "$WORK/evals/$name/table_axis.csv" "$RESULTS/${name}_axis.csv" || exit 1
       python train.py record-success --ckpt "$ck" --summary "$WORK/$name.json" --suite "plus:$suite" \
         --expect-episodes "${PLUS_EXPECT:-2450}" --out "$RESULTS/policy_success.jsonl" || exit 1 ;;
+    # refplus:SUBSTRATE:SUITE: the trained checkpoint on the reference's own task list of SUITE (eval.py
+    # --protocol libero-plus: every LIBERO-Plus task once, init state 0, the reference's instructions; the pack of
+    # `python -m mjx_tasks.eval.carry pack --protocol libero-plus`), recorded as suite "libero-plus" once every
+    # planned task ran (resumable like eval:*: REFPLUS_BUDGET s, default 500, then run it again); REFPLUS_FLAGS
+    # adds flags (the CPU rehearsal: --table ... --max-tasks 1 --max-steps 8). The axis table comes back too.
+    refplus:*)
+      spec=${part#refplus:}; s=${spec%%:*}; suite=${spec#*:}
+      ck="$WORK/runs/${s}_${SCALE}/final"; name="refplus_${s}_${SCALE}_${suite}"
+      python eval.py --protocol libero-plus --policy "ckpt:$ck" --suites "$suite" --quiet \
+        --time-budget "${REFPLUS_BUDGET:-500}" --runs-dir "$WORK/evals" --name "$name" --out "$WORK/$name.json" \
+        --bench-record "$RESULTS/eval_grid.jsonl" ${REFPLUS_FLAGS:-} || exit 1
+      cp "$WORK/$name.json" "$RESULTS/" && cp "$WORK/evals/$name/tables.md" "$RESULTS/${name}_tables.md" || exit 1
+      python train.py record-success --ckpt "$ck" --summary "$WORK/$name.json" --suite libero-plus \
+        --out "$RESULTS/policy_success.jsonl" || exit 1 ;;
     # gpu:PART: a part of bench/gpu_session.sh in the same chain (e.g. gpu:refplus:libero_spatial, gpu:latency:all),
     # so a window's spare minutes measure something else; its records land in $RESULTS too.
     gpu:*) RESULTS="$RESULTS" bash bench/gpu_session.sh "${part#gpu:}" || exit 1 ;;

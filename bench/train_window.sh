@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # One warm GPU window for the learned-policy route, driven from short device calls:
 #   call 1-2: the payload parts of ../shared/device/README.md (staged in /tmp/payload)
-#   call 3:   bash bench/train_window.sh start PART...   (carry .device/3 and .carry; returns after POLL_S)
+#   call 3:   bash bench/train_window.sh start PART...   (carry .device/3 and .carry; returns after POLL_S;
+#             or stage .device/3 in /tmp/payload with more packs in call 3, and start in call 4)
 #   then:     bash bench/train_window.sh poll            (again within the machine's idle release, until "chain done")
 #   and:      bash bench/train_window.sh fetch [DIR]     (the next files of DIR, default the backbone: part's parts,
 #                                                         at most 8 files / 60 MiB per call; again until "all fetched")
@@ -100,8 +101,16 @@ check_scenes() {
 case "${1:-}" in
   start)
     shift
-    # NO_PAYLOAD=1: the packages are already importable (the CPU rehearsal of this script).
-    [ -n "${NO_PAYLOAD:-}" ] || { cp .device/3/* /tmp/payload/ && bash .device/3/install.sh; } || exit 1
+    # NO_PAYLOAD=1: the packages are already importable (the CPU rehearsal of this script). The payload's third
+    # part comes with this call (.device/3) or was staged in $PAYLOAD by an earlier one, so a fourth call can
+    # carry more packs and start.
+    if [ -z "${NO_PAYLOAD:-}" ]; then
+      PAYLOAD=${PAYLOAD:-/tmp/payload}
+      if [ -d .device/3 ]; then cp .device/3/* "$PAYLOAD/" || exit 1; fi
+      [ -f "$PAYLOAD/install.sh" ] || { echo "train_window: the payload's part 3 is neither in this call" \
+        "(.device/3) nor staged in $PAYLOAD (cp .device/3/* there)" >&2; exit 1; }
+      bash "$PAYLOAD/install.sh" || exit 1
+    fi
     # The tokenizer package bench/stage_tree.sh staged beside the tree (the GPU image has none).
     STAGED=$(dirname "${TREE:-/tmp/stage/tree.tar.xz}")
     if [ -f "$STAGED/qwen.tar.xz" ]; then mkdir -p /tmp/site && tar -xJf "$STAGED/qwen.tar.xz" -C /tmp/site || exit 1; fi

@@ -200,6 +200,31 @@ def test_readme_block_shows_the_comparison_data_rows_only(tmp_path: Path):
         make_results.update_readme("no markers\n", "T")
 
 
+def test_readme_block_adds_the_reference_protocol_column_once_a_row_has_one(tmp_path: Path):
+    data = make_results.COMPARISON_DATA
+    write(tmp_path / "policy_success.jsonl", [
+        ok("effvla", "libero_spatial", 0.86, 500, data=data, train_steps=18700),
+        ok("effvla", "libero-plus", 0.5, 2402, data=data, train_steps=18700, protocol="libero-plus",
+           ref_suites=["libero_spatial"]),
+        ok("effvla", "libero-plus", 0.7, 2518, data=data, train_steps=18700, protocol="libero-plus",
+           ref_suites=["libero_object"]),
+        ok("oft", "libero_spatial", 0.5, 500, data=data, train_steps=18700),
+    ])
+    readme = tmp_path / "README.md"
+    readme.write_text(f"{make_results.README_BEGIN}\n{make_results.README_END}\n")
+    lines = [line for line in make_results.render_readme(tmp_path, readme).splitlines() if line.startswith("| ")]
+    assert lines[0].split(" | ")[3:5] == ["LIBERO-Plus %", "LIBERO-Plus ref. protocol %"]
+    eff = lines[2].strip("| ").split(" | ")
+    p = (0.5 * 2402 + 0.7 * 2518) / 4920                                 # weighted by task count, as the reference
+    assert eff[:5] == ["effvla", "86.0 ± 1.6", "-", "-", f"{100 * p:.1f} ± {100 * math.sqrt(p * (1 - p) / 4920):.1f} "
+                                                         "(object, spatial)"]
+    assert lines[1].strip("| ").split(" | ")[4] == "-"                   # oft: no reference run
+    # and RESULTS.md's full table gives it a column of its own, outside the bands protocol's pooled one
+    full = section(make_results.render(tmp_path), "Substrates at `sim` scale")
+    header = next(line for line in full if line.startswith("| substrate"))
+    assert "| libero-plus % | latency ms |" in header and "LIBERO-Plus pooled" not in header
+
+
 def test_readme_block_is_what_the_records_give():
     assert (make_results.README_PATH.read_text() == make_results.render_readme()), "run python bench/make_results.py"
 

@@ -1,4 +1,4 @@
-"""bench/train_window.sh poll: what a device call brings back (at most 8 files per call there)."""
+"""bench/train_window.sh: what `poll` brings back (at most 8 files per device call there), and where `start` finds\nthe payload's third part."""
 
 from __future__ import annotations
 
@@ -99,3 +99,21 @@ def test_train_session_hands_gpu_parts_to_gpu_session(tmp_path):
     assert p.returncode == 1
     assert "=== " in p.stdout and " no-such-part" in p.stdout          # gpu_session.sh's own part header
     assert "unknown part no-such-part" in p.stderr
+
+
+def test_start_installs_a_payload_staged_by_an_earlier_call(tmp_path):
+    """Without .device/3 in the call, `start` runs the install.sh staged in PAYLOAD, and says in one line
+    when there is none."""
+    payload = tmp_path / "payload"
+    payload.mkdir()
+    env = {**os.environ, "PAYLOAD": str(payload), "WINDOW_RESULTS": str(tmp_path / "results"),
+           "WINDOW_PID": str(tmp_path / "chain.pid")}
+    env.pop("NO_PAYLOAD", None)
+    run = lambda: subprocess.run(["bash", str(ROOT / "bench/train_window.sh"), "start", "eval:x:libero_spatial"],  # noqa: E731
+                                 cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60)
+    p = run()
+    assert p.returncode == 1 and p.stderr.strip().count("\n") == 0
+    assert "neither in this call (.device/3) nor staged in" in p.stderr
+    (payload / "install.sh").write_text("echo staged install ran; exit 3\n")
+    p = run()
+    assert p.returncode == 1 and "staged install ran" in p.stdout
