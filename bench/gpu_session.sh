@@ -24,8 +24,9 @@ for part in "$@"; do
     eval) python eval.py --grid libero --suites libero_spatial --policy zero --quiet --out "$RESULTS/eval_default.json" ;;
     profile:*) python bench/env_profile.py --worlds "${part#profile:}" --out "$RESULTS/env_profile.jsonl" ${PROFILE_FLAGS:-} --parts \
                  "${PROFILE_PARTS:-mjx_shared,mjx_shared:graph=WARP_STAGED,mjx_shared:graph=JAX,mjx_shared:graph=NONE,mjx_shared:solver=CG,env}" ;;
-    # trace:N: per-function time of one mujoco_warp substep at N worlds, for each of TRACE_VARIANTS.
-    trace:*) python bench/warp_trace.py --worlds "${part#trace:}" --out "$RESULTS/warp_trace.jsonl" --variants \
+    # trace:N: per-function time of one mujoco_warp substep at N worlds, for each of TRACE_VARIANTS; TRACE_FLAGS
+    # adds flags (--expert-inits 0-7: the expert's states along its episodes instead of the settled one).
+    trace:*) python bench/warp_trace.py --worlds "${part#trace:}" --out "$RESULTS/warp_trace.jsonl" ${TRACE_FLAGS:-} --variants \
                "${TRACE_VARIANTS:-base,opt.broadphase=SAP_TILE,nconmax=128;njmax=384,opt.solver=CG,opt.cone=PYRAMIDAL,opt.disableflags=CONTACT}" ;;
     # TASKS (e.g. TASKS=0-3) restricts expert / plus parts to the tasks whose packs this machine has; for plus
     # set EPISODES=7*ntasks so every task gets the 7 episodes per cell of the full grid (bench/plus_records.py

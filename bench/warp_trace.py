@@ -4,7 +4,11 @@
     python bench/warp_trace.py --worlds 4096 --variants base,opt.broadphase=SAP_TILE --out bench/results/warp_trace.jsonl
 
 The state is task 0's init state 0 with its fixture placement, settled for 0.6 s on CPU MuJoCo with the
-arm held by gravity compensation (ctrl = bias torques), the same in every world. One `mjw.step` is captured as a CUDA graph with
+arm held by gravity compensation (ctrl = bias torques), the same in every world; or, with `--expert-inits`,
+the CPU expert's state after each control step of its episodes from those init states (qpos, qvel, ctrl and
+the solver's warm start), tiled over the worlds: what a batch in the middle of an evaluation solves, where
+a substep's Newton loop waits for the world that needs the most iterations (the settled state needs one;
+mjx_tasks/fidelity/solver_iterations.py counts them along the expert's episodes). One `mjw.step` is captured as a CUDA graph with
 mujoco_warp's EventTracer inside (as its testspeed tool does); the record holds the mean ms per substep of
 every traced function (nested names joined by '/'), the wall ms per substep, env_steps_per_s for the
 env's 25 substeps, and contacts / constraint rows per world.
@@ -55,6 +59,35 @@ def held_state(suite: str, task: int, settle_substeps: int = 300) -> tuple[mujoc
     return m, d
 
 
+STATE_FIELDS = ("qpos", "qvel", "ctrl", "qacc_warmstart")
+
+
+def expert_states(suite: str, task: int, inits: list[int], nq: int, max_steps: int | None = None
+                  ) -> dict[str, np.ndarray]:
+    """STATE_FIELDS after every control step of the CPU expert's episodes of `task` from `inits`."""
+    from mjx_tasks.expert.cpu import CpuExpert
+
+    ex = CpuExpert(suite, task)
+    if ex.env.model.nq != nq:
+        raise SystemExit(f"warp_trace: the expert's scene has nq {ex.env.model.nq}, the traced one {nq}")
+    rows: dict[str, list] = {k: [] for k in STATE_FIELDS}
+    for i in inits:
+        ex.reset(i)
+        for _, _, _, _, atoms, _ in ex.steps(ex.horizon if max_steps is None else max_steps):
+            for k in STATE_FIELDS:
+                rows[k].append(getattr(ex.env.data, k).copy())
+            if atoms.all():
+                break
+    return {k: np.stack(v) for k, v in rows.items()}
+
+
+def put_states(dx, states: dict[str, np.ndarray], worlds: int) -> None:
+    """World w gets sample w mod the number of samples, in every STATE_FIELDS array of the warp Data."""
+    idx = np.arange(worlds) % len(states["qpos"])
+    for k in STATE_FIELDS:
+        getattr(dx, k).assign(states[k][idx].astype(np.float32))
+
+
 def flatten(trace: dict, prefix: str = "") -> dict[str, list[float]]:
     """EventTracer's nested {name: (times, sub)} as {"a/b": times}."""
     out = {}
@@ -66,7 +99,7 @@ def flatten(trace: dict, prefix: str = "") -> dict[str, list[float]]:
 
 
 def measure(m: mujoco.MjModel, d: mujoco.MjData, worlds: int, variant: str, steps: int,
-            substeps: int) -> dict:
+            substeps: int, states: dict[str, np.ndarray] | None = None) -> dict:
     nconmax, njmax, overrides = 256, 768, []
     if variant != "base":
         for item in variant.split(";"):
@@ -81,6 +114,8 @@ def measure(m: mujoco.MjModel, d: mujoco.MjData, worlds: int, variant: str, step
     if overrides:
         mjw_io.override_model(mx, overrides)
     dx = mjw.put_data(m, d, nworld=worlds, nconmax=nconmax, njmax=njmax)
+    if states is not None:
+        put_states(dx, states, worlds)
     cuda = wp.get_device().is_cuda
     sums: dict[str, float] = {}
     with warp_util.EventTracer(enabled=cuda) as tracer:
@@ -108,6 +143,7 @@ def measure(m: mujoco.MjModel, d: mujoco.MjData, worlds: int, variant: str, step
             "ms_per_substep": round(ms, 3), "env_steps_per_s": round(worlds / (substeps * ms * 1e-3), 1),
             "contacts_per_world": nacon / worlds, "constraints_per_world": float(dx.nefc.numpy().mean()),
             "solver_niter_mean": float(dx.solver_niter.numpy().mean()),
+            "solver_niter_max": int(dx.solver_niter.numpy().max()),
             "functions_ms": {k: round(v / steps, 4) for k, v in sums.items()}}
 
 
@@ -118,16 +154,26 @@ def main(argv=None) -> None:
     p.add_argument("--steps", type=int, default=20, help="substeps timed per variant")
     p.add_argument("--suite", default="libero_spatial")
     p.add_argument("--task", type=int, default=0)
+    p.add_argument("--expert-inits", default=None,
+                   help="trace the CPU expert's states along its episodes from these init states (e.g. 0-7) "
+                        "instead of the settled one")
+    p.add_argument("--expert-max-steps", type=int, default=None, help="control steps per expert episode")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
     wp.init()
     m, d = held_state(a.suite, a.task)
     substeps = int(round(0.05 / m.opt.timestep))
+    states = None
+    if a.expert_inits:
+        lo, _, hi = a.expert_inits.partition("-")
+        inits = list(range(int(lo), int(hi or lo) + 1))
+        states = expert_states(a.suite, a.task, inits, m.nq, a.expert_max_steps)
     meta = {"device": wp.get_device().name, "date": datetime.date.today().isoformat(),
             "git_commit": paths.git_commit(), "suite": a.suite, "task": a.task,
+            "state": f"expert:{a.expert_inits} ({len(states['qpos'])} samples)" if states else "held",
             "command": "python bench/warp_trace.py " + " ".join(sys.argv[1:] if argv is None else argv)}
     for variant in a.variants.split(","):
-        rec = {**meta, **measure(m, d, a.worlds, variant, a.steps, substeps)}
+        rec = {**meta, **measure(m, d, a.worlds, variant, a.steps, substeps, states)}
         top = sorted(rec["functions_ms"].items(), key=lambda kv: -kv[1])[:12]
         print(json.dumps({k: v for k, v in rec.items() if k != "functions_ms"}), flush=True)
         for k, v in top:
