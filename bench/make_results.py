@@ -56,6 +56,12 @@ class Table:
 
 
 TABLES: dict[str, Table] = {
+    "solver_iterations.jsonl": Table(
+        "Solver iterations per substep (CPU MuJoCo, the expert's episodes)",
+        "`python -m mjx_tasks.fidelity.solver_iterations` (one line per episode, then a `summary`; over_cap: share of "
+        "substeps needing more than the cap; per_cap: replays under the cap whose success agreed, median end error)",
+        ("kind", "suite", "task", "substeps", "niter_mean", "niter_p99", "niter_max", "expected_batch_max", "over_cap",
+         "per_cap")),
     "policy_success.jsonl": Table(
         "Learned policies: success", "`train.py record-success` after `eval.py --policy ckpt:...`",
         ("substrate", "scale", "suite", "episodes", "success_rate", "train_minutes")),
