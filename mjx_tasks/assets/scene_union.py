@@ -90,14 +90,6 @@ def group_of(suite: str, task: int) -> str | None:
     return None
 
 
-def task_scene(suite: str, task: int, union: bool) -> str:
-    """The scene id a world of `task` runs in: its union's when `union` and it has one, else its own."""
-    name = group_of(suite, task) if union else None
-    if name is not None:
-        return load(name)["scene"]
-    return json.loads(export.export_task(suite, int(task)).read_text())["scene"]
-
-
 def description_path(name: str) -> Path:
     return paths.libero_root() / "unions" / f"{name}.json"
 

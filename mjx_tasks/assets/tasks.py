@@ -30,6 +30,13 @@ def load_task(suite: str, index: int) -> dict[str, Any]:
     return json.loads(p.read_text())
 
 
+def task_scene(suite: str, index: int, union: bool = False) -> str:
+    """The scene id a world of a task runs in: its union's (mjx_tasks.assets.scene_union) when `union` and it
+    has one, else its own."""
+    name = scene_union.group_of(suite, index) if union else None
+    return scene_union.load(name)["scene"] if name is not None else load_task(suite, index)["scene"]
+
+
 def init_states(suite: str, index: int, m: mujoco.MjModel) -> np.ndarray:
     """A task's stored init states [50, 1 + nq + nv] in the layout of `m`: its own scene, that scene with
     distractors (parked at qpos0), or the suite's union scene (scene_union.map_states)."""
@@ -69,7 +76,7 @@ def scene_info_from_cache(suite: str, tasks: tuple[int, ...], edits=None, union:
     for drawing and inspecting perturbations on the host (tools, tests). `union`: the tasks' union scene."""
     tasks = tuple(int(t) for t in tasks)
     specs = tuple(json.loads((paths.task_dir(suite) / f"{t:02d}.json").read_text()) for t in tasks)
-    scenes = {scene_union.task_scene(suite, t, union) for t in tasks}
+    scenes = {task_scene(suite, t, union) for t in tasks}
     if len(scenes) != 1:
         raise ValueError(f"tasks {tasks} of {suite} use {len(scenes)} scenes; a SceneInfo describes one")
     sid = scenes.pop()

@@ -14,6 +14,7 @@ runs only its share of the unfinished cells (grid.share) and appends to its own 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import sys
 import time
 import zlib
@@ -26,9 +27,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_tasks.assets import scene, scene_union
+from mjx_tasks.assets import scene
 from mjx_tasks.assets.progress import Progress
-from mjx_tasks.assets.tasks import load_task
+from mjx_tasks.assets.tasks import task_scene
 from mjx_tasks.eval import grid as grid_lib
 from mjx_tasks.eval import rerun_log, video
 from mjx_tasks.eval.rollout import batch_program, check_batch, over_devices
@@ -65,14 +66,6 @@ class EngineConfig:
 
 def cell_key(seed: int, cell: grid_lib.Cell) -> jax.Array:
     return jax.random.fold_in(jax.random.PRNGKey(seed), zlib.crc32(cell.id.encode()) & 0x7FFFFFFF)
-
-
-def _scene_of(suite: str, task: int) -> str:
-    return load_task(suite, task)["scene"]
-
-
-def _union_scene_of(suite: str, task: int) -> str:
-    return scene_union.task_scene(suite, task, union=True)
 
 
 def merge_worlds(acc: Perturbation, tree: Perturbation, mask: np.ndarray) -> Perturbation:
@@ -339,7 +332,7 @@ def _batches(cfg: EngineConfig, done: dict, max_worlds: int) -> list[grid_lib.Ba
     """This process's batches. One process: the whole grid's plan (a resumed run re-runs the very same
     batches). Several: the plan of this process's share of the cells unfinished now; every process must
     have read the same finished cells, so none writes before all have read (the barrier)."""
-    scene_of = _union_scene_of if cfg.union_scenes else _scene_of
+    scene_of = functools.partial(task_scene, union=cfg.union_scenes)
     if cfg.num_processes == 1:
         return grid_lib.plan(cfg.cells, scene_of, max_worlds)
     if jax.process_count() > 1:

@@ -20,10 +20,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_tasks.assets import scene_union
 from mjx_tasks.assets.demo_format import DemoError, Episode, ShardWriter
 from mjx_tasks.assets.progress import Progress
 from mjx_tasks.assets.suites import EVAL_SUITES, get_suite, parse_tasks
+from mjx_tasks.assets.tasks import task_scene
 from mjx_tasks.expert import expert
 from mjx_tasks.sim import obs_format
 from mjx_tasks.sim.batched import BatchedEnv, RenderConfig
@@ -53,7 +53,7 @@ def _scene_groups(suite: str, tasks: list[int], union_scenes: bool = False) -> l
     the union scene of their group (mjx_tasks.assets.scene_union: all of libero_object, some of libero_10)."""
     groups: dict[str, list[int]] = {}
     for t in tasks:
-        groups.setdefault(scene_union.task_scene(suite, t, union_scenes), []).append(t)
+        groups.setdefault(task_scene(suite, t, union_scenes), []).append(t)
     return list(groups.values())
 
 

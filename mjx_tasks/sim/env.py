@@ -25,7 +25,7 @@ from mujoco import mjx
 
 from mjx_tasks.assets import scene, scene_union
 from mjx_tasks.assets.suites import SETTLE_ACTION, SETTLE_STEPS, get_suite, parse_tasks
-from mjx_tasks.assets.tasks import init_states, load_task
+from mjx_tasks.assets.tasks import init_states, load_task, task_scene
 from mjx_tasks.sim import arm as arm_lib
 from mjx_tasks.sim import controller as osc
 from mjx_tasks.sim import predicates
@@ -90,8 +90,9 @@ class EnvConfig:
     #   with one point per pair: a bowl dropped on a ramekin (libero_spatial task 5, init 2) then got 50
     #   contacts where MuJoCo has 62 and landed 64 mm from MuJoCo's bowl (0.07 mm with "primitive").
     box_box: str = "primitive"
-    # union_scene: all tasks in the suite's union scene (mjx_tasks.assets.scene_union: libero_object's 10
-    #   scenes as one, each task's unused objects parked), so they share one batch and one program.
+    # union_scene: tasks that have a union scene run in it (mjx_tasks.assets.scene_union: libero_object's 10
+    #   scenes as one, libero_10's 0,1,4,7 and 2,8 as one each; each task's unused objects parked), so they
+    #   share one batch and one program; the env's tasks must then share one scene.
     union_scene: bool = False
 
 
@@ -128,7 +129,7 @@ class LiberoEnv:
         self.task_ids = tuple(task_ids)
         self.specs = [load_task(config.suite, t) for t in task_ids]
         # union_scene: tasks of a union (mjx_tasks.assets.scene_union) run in its scene, the others in their own.
-        scenes = {scene_union.task_scene(config.suite, t, config.union_scene) for t in task_ids}
+        scenes = {task_scene(config.suite, t, config.union_scene) for t in task_ids}
         if len(scenes) != 1:
             raise ValueError(f"tasks {task_ids} of {config.suite} use {len(scenes)} different scenes; an env holds "
                              "one scene (libero_spatial and libero_goal share one across the suite, libero_object "

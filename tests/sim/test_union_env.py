@@ -94,12 +94,12 @@ def test_union_world_matches_the_task_own_scene_env(object_union_env, union_run)
 
 
 def test_union_scene_leaves_tasks_without_one_in_their_own_scene():
-    from mjx_tasks.assets.tasks import load_task
+    from mjx_tasks.assets.tasks import load_task, task_scene
 
-    assert scene_union.task_scene("libero_spatial", 0, union=True) == load_task("libero_spatial", 0)["scene"]
-    assert scene_union.task_scene("libero_10", 3, union=True) == load_task("libero_10", 3)["scene"]
-    assert scene_union.task_scene("libero_10", 8, union=True) == scene_union.load("libero_10-2-8")["scene"]
-    assert scene_union.task_scene("libero_10", 8, union=False) == load_task("libero_10", 8)["scene"]
+    assert task_scene("libero_spatial", 0, union=True) == load_task("libero_spatial", 0)["scene"]
+    assert task_scene("libero_10", 3, union=True) == load_task("libero_10", 3)["scene"]
+    assert task_scene("libero_10", 8, union=True) == scene_union.load("libero_10-2-8")["scene"]
+    assert task_scene("libero_10", 8, union=False) == load_task("libero_10", 8)["scene"]
 
 
 def test_libero_10_tasks_share_their_group_s_union():
