@@ -72,12 +72,9 @@ def expert_states(suite: str, task: int, inits: list[int], nq: int, max_steps: i
         raise SystemExit(f"warp_trace: the expert's scene has nq {ex.env.model.nq}, the traced one {nq}")
     rows: dict[str, list] = {k: [] for k in STATE_FIELDS}
     for i in inits:
-        ex.reset(i)
-        for _, _, _, _, atoms, _ in ex.steps(ex.horizon if max_steps is None else max_steps):
+        for _ in ex.episode(i, max_steps):
             for k in STATE_FIELDS:
                 rows[k].append(getattr(ex.env.data, k).copy())
-            if atoms.all():
-                break
     return {k: np.stack(v) for k, v in rows.items()}
 
 

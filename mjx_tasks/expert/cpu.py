@@ -75,11 +75,18 @@ class CpuExpert:
             yield t, ps, cmd, np.asarray(action), self.atoms(), nxt
             ps = nxt
 
-    def run(self, init_index: int, max_steps: int | None = None, trace: bool = False) -> dict:
+    def episode(self, init_index: int, max_steps: int | None = None):
+        """`reset(init_index)`, then `steps` until the goal holds (that step included) or the horizon
+        (`max_steps` if shorter): one evaluation episode, as LIBERO ends it at its first success."""
         self.reset(init_index)
-        horizon = self.horizon if max_steps is None else min(max_steps, self.horizon)
+        for item in self.steps(self.horizon if max_steps is None else min(max_steps, self.horizon)):
+            yield item
+            if item[4].all():
+                return
+
+    def run(self, init_index: int, max_steps: int | None = None, trace: bool = False) -> dict:
         log, success, t, ps = [], False, 0, None
-        for t, before, cmd, a, atoms, ps in self.steps(horizon):
+        for t, before, cmd, a, atoms, ps in self.episode(init_index, max_steps):
             if trace:
                 d = self.env.data
                 sub = int(before.sub)
@@ -87,9 +94,7 @@ class CpuExpert:
                             "target": np.asarray(cmd.pos).round(4).tolist(), "action": a.round(3).tolist(),
                             "atoms": atoms.tolist(),
                             "item": d.xpos[self.plan.body[0, min(sub, self.plan.kind.shape[1] - 1)]].round(4).tolist()})
-            if atoms.all():
-                success = True
-                break
+            success = bool(atoms.all())
         out = {"suite": self.suite, "task": self.task, "init_index": init_index, "success": success, "steps": t,
                "sub": int(ps.sub), "phase": int(ps.phase), "tries": int(ps.tries)}
         if trace:

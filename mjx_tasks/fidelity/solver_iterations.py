@@ -117,15 +117,11 @@ def study_episode(ex: CpuExpert, init_index: int, caps: Sequence[int], max_steps
     replayed open loop uncapped, under each cap, and from the float32-rounded init state (the floor), each
     HOLD_STEPS longer."""
     t0 = time.perf_counter()
-    horizon = ex.horizon if max_steps is None else min(max_steps, ex.horizon)
     actions, success = [], False
     with counting_iterations() as counts:
-        ex.reset(init_index)
-        for _, _, _, action, atoms, _ in ex.steps(horizon):
+        for _, _, _, action, atoms, _ in ex.episode(init_index, max_steps):
             actions.append(action)
-            if atoms.all():
-                success = True
-                break
+            success = bool(atoms.all())
     acts = np.clip(np.asarray(actions, np.float64), -1.0, 1.0)
     hold = np.zeros((HOLD_STEPS, acts.shape[1]))
     hold[:, -1] = acts[-1, -1]
