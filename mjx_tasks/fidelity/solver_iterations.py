@@ -141,10 +141,11 @@ def study_episode(ex: CpuExpert, init_index: int, caps: Sequence[int], max_steps
             "floor": {key: floor[key] for key in keep}, "caps": capped, "wall_s": time.perf_counter() - t0}
 
 
-def summarize(records: Sequence[dict], counts_by_episode: Sequence[Sequence[int]]) -> dict[str, Any]:
-    """Pooled over episodes: the iteration distribution and, per cap, replays whose success agreed and the
-    median end-of-episode object error next to the floor's."""
-    pooled = np.concatenate([np.asarray(c) for c in counts_by_episode])
+def summarize(records: Sequence[dict]) -> dict[str, Any]:
+    """Pooled over episodes: the iteration distribution (from the episodes' histograms) and, per cap, replays
+    whose success agreed and the median end-of-episode object error next to the floor's."""
+    pooled = np.concatenate([np.repeat(np.array(list(r["niter_hist"]), int), list(r["niter_hist"].values()))
+                             for r in records])
     caps = sorted({int(k) for r in records for k in r["caps"]})
     out = distribution(pooled, caps)
     out["episodes"] = len(records)
@@ -175,19 +176,18 @@ def main(argv: list[str] | None = None) -> list[dict]:
     prov = {"device": "cpu", "mujoco": mujoco.__version__, "date": datetime.date.today().isoformat(),
             "git_commit": paths.git_commit(),
             "command": "python -m mjx_tasks.fidelity.solver_iterations " + " ".join(sys.argv[1:] if argv is None else argv)}
-    records, counts = [], []
+    records = []
     for t in tasks:
         ex = islands_off_expert(a.suite, t)
         for i in inits:
             rec = study_episode(ex, i, caps, a.max_steps)
-            counts.append([k for k, n in rec["niter_hist"].items() for _ in range(n)])
             records.append({**rec, **prov})
             caps_text = "  ".join(f"cap {k}: agree {int(c['success_agree'])} end {1e3 * c['obj_err_end_m']:.2f} mm"
                                   for k, c in rec["caps"].items())
             print(f"{a.suite} {t} init {i}: success {rec['expert_success']}, {rec['substeps']} substeps, niter mean "
                   f"{rec['niter_mean']:.2f} max {rec['niter_max']}; floor end {1e3 * rec['floor']['obj_err_end_m']:.2f}"
                   f" mm; {caps_text}", flush=True)
-    summary = {"kind": "summary", "suite": a.suite, "tasks": tasks, "inits": inits, **summarize(records, counts), **prov}
+    summary = {"kind": "summary", "suite": a.suite, "tasks": tasks, "inits": inits, **summarize(records), **prov}
     print(json.dumps({k: v for k, v in summary.items() if k not in ("niter_hist", "command")}))
     if a.record:
         Path(a.record).parent.mkdir(parents=True, exist_ok=True)

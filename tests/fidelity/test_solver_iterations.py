@@ -81,3 +81,12 @@ def test_bad_flags_are_one_line():
         SI.main(["--caps", "0", "--tasks", "0"])
     with pytest.raises(SystemExit, match="solver_iterations: "):
         SI.main(["--tasks", "12"])
+
+
+def test_the_summary_pools_the_episodes_histograms():
+    ep = lambda hist, end: {"niter_hist": hist, "floor": {"obj_err_end_m": 0.0},  # noqa: E731
+                            "caps": {4: {"success_agree": True, "obj_err_end_m": end}}}
+    out = SI.summarize([ep({1: 3, 5: 1}, 0.1), ep({2: 2}, 0.3)])
+    assert out["niter_hist"] == {1: 3, 2: 2, 5: 1} and out["substeps"] == 6 and out["niter_max"] == 5
+    assert math.isclose(out["niter_mean"], 12 / 6) and out["over_cap"] == {4: 1 / 6}
+    assert out["per_cap"] == {4: {"success_agree": 2, "obj_err_end_median_m": 0.2}} and out["episodes"] == 2
