@@ -379,21 +379,24 @@ def render_readme_substrates(rows: Rows | None, latency_rows: Rows, name: str = 
     best = best_latency(latency_rows)
     # the reference protocol's column (eval.py --protocol libero-plus, pooled by task count) once a row has one
     has_ref = any(suite_of(r) == "libero-plus" for recs in groups.values() for _, r in recs)
-    header = ["substrate (`sim`)", "libero_spatial %", "libero_object %", "LIBERO-Plus %",
+    # one LIBERO-Plus column per suite's grid: a pool over whichever grids a row has would set a row with
+    # libero_object's grid (easier) beside one without it
+    plus_suites = sorted({suite_of(r) for recs in groups.values() for _, r in recs
+                          if suite_of(r).startswith("plus:")}, key=suite_order) or ["plus:libero_spatial"]
+    header = ["substrate (`sim`)", "libero_spatial %", "libero_object %",
+              *(f"LIBERO-Plus {s[len('plus:'):].removeprefix('libero_')} %" for s in plus_suites),
               *(["LIBERO-Plus ref. protocol %"] if has_ref else []), "steps", "ms / chunk",
               "paper: LIBERO-Plus % / ms (l/l/l)"]
     table = []
     for key in sorted(groups, key=row_order):
         recs = [r for _, r in groups[key]]
-        plus = [r for r in recs if suite_of(r).startswith("plus:")]
-        plus_suites = sorted({suite_of(r)[len("plus:"):].removeprefix("libero_") for r in plus})
         ref = [r for r in recs if suite_of(r) == "libero-plus"]
         ref_suites = sorted({s.removeprefix("libero_") for r in ref for s in r.get("ref_suites") or ()})
         lat = min((r["mean_ms"] for _, r in best.get(key[:2], {}).values()), default=None)
         cell = paper.CELLS.get((key[0], "l/l/l"))
         table.append([key[0], short_cell([r for r in recs if suite_of(r) == "libero_spatial"]),
                       short_cell([r for r in recs if suite_of(r) == "libero_object"]),
-                      short_cell(plus) + (f" ({', '.join(plus_suites)})" if plus else ""),
+                      *(short_cell([r for r in recs if suite_of(r) == s]) for s in plus_suites),
                       *([short_cell(ref) + (f" ({', '.join(ref_suites)})" if ref_suites else "")] if has_ref else []),
                       ", ".join(sorted({format_value(r.get("train_steps")) for r in recs})),
                       "-" if lat is None else f"{lat:.2f}",

@@ -192,9 +192,10 @@ def test_readme_block_shows_the_comparison_data_rows_only(tmp_path: Path):
     lines = [line for line in text.splitlines() if line.startswith("| ")]
     assert [line.split(" | ")[0] for line in lines[1:]] == ["| oft", "| effvla"]        # the paper's order
     eff = lines[2].strip("| ").split(" | ")
-    assert eff == ["effvla", "86.0 ± 1.6", "97.2 ± 0.7", "50.0 ± 0.7 (object, spatial)", "18700", "2.49", "79.8 / 39.2"]
+    assert lines[0].split(" | ")[3:5] == ["LIBERO-Plus spatial %", "LIBERO-Plus object %"]   # a column per grid
+    assert eff == ["effvla", "86.0 ± 1.6", "97.2 ± 0.7", "40.0 ± 1.0", "60.0 ± 1.0", "18700", "2.49", "79.8 / 39.2"]
     oft = lines[1].strip("| ").split(" | ")
-    assert oft[1:6] == ["50.0 ± 2.2", "-", "-", "13830", "-"] and oft[6] == "79.0 / 40.1"
+    assert oft[1:7] == ["50.0 ± 2.2", "-", "-", "-", "13830", "-"] and oft[7] == "79.0 / 40.1"
     assert make_results.update_readme(text, "T").count(make_results.README_BEGIN) == 1
     with pytest.raises(SystemExit, match="needs exactly one"):
         make_results.update_readme("no markers\n", "T")
@@ -213,7 +214,7 @@ def test_readme_block_adds_the_reference_protocol_column_once_a_row_has_one(tmp_
     readme = tmp_path / "README.md"
     readme.write_text(f"{make_results.README_BEGIN}\n{make_results.README_END}\n")
     lines = [line for line in make_results.render_readme(tmp_path, readme).splitlines() if line.startswith("| ")]
-    assert lines[0].split(" | ")[3:5] == ["LIBERO-Plus %", "LIBERO-Plus ref. protocol %"]
+    assert lines[0].split(" | ")[3:5] == ["LIBERO-Plus spatial %", "LIBERO-Plus ref. protocol %"]
     eff = lines[2].strip("| ").split(" | ")
     p = (0.5 * 2402 + 0.7 * 2518) / 4920                                 # weighted by task count, as the reference
     assert eff[:5] == ["effvla", "86.0 ± 1.6", "-", "-", f"{100 * p:.1f} ± {100 * math.sqrt(p * (1 - p) / 4920):.1f} "
