@@ -6,6 +6,7 @@
     python train.py bench --substrate effvla --scale sim --batches 64,128 --record bench/results/train.jsonl
     python train.py record-success --ckpt RUN/final --summary EVAL.json --suite S   # policy_success.jsonl
     python train.py cast-ckpt --ckpt RUN/final --out BACKBONE [--dtype bfloat16]   # half-size copy (--backbone)
+(the subcommands live in effvla_jax/train_bench.py and effvla_jax/train_records.py; this file is the training run)
 
 Stage A trains the action head (+ projector) with V and L frozen (optimiser masks); stage B trains
 everything. Losses come from effvla_jax.policy.loss (L1, flow matching, FAST next-token). Masters are
@@ -29,11 +30,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import gc
 import json
 import math
 import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -45,6 +44,7 @@ import numpy as np
 
 from effvla_jax import checkpoint, multihost, optim, policy, scales
 from effvla_jax import train_bench as TB
+from effvla_jax import train_records as TR
 from effvla_jax import train_step as TS
 from effvla_jax.train_data import ActionNorm, Batcher, obs_meta
 from effvla_jax.train_feed import device_table, step_feed
@@ -458,40 +458,11 @@ def train(a: argparse.Namespace) -> dict:
     run.save(step, params, cfg, meta, opt_state, a.keep)
     final = run.save_final(params, cfg, meta)
     if a.record and primary:
-        paths.append_jsonl(a.record, throughput_record(a, cfg, out / "log.jsonl", start_step, meta, n_params))
+        paths.append_jsonl(a.record, TR.throughput_record(a, cfg, out / "log.jsonl", start_step, meta, n_params))
     if primary:
         print(f"[train] done: step {step}, loss {last_m.get('loss')}; checkpoint {final}\n"
               f"        evaluate: python eval.py --policy ckpt:{final} --suite <suite>", file=sys.stderr)
     return {"step": step, "final": str(final), "last": last_m}
-
-
-def throughput_record(a: argparse.Namespace, cfg, log_path: Path, start_step: int, meta: dict,
-                      n_params: int) -> dict:
-    """One train.jsonl line for this invocation: medians over its log lines after the first (which
-    holds compilation), so the figure is the steady state the run trained at."""
-    lines = [json.loads(x) for x in log_path.read_text().splitlines() if x.strip()]
-    lines = [r for r in lines if r.get("step", 0) > start_step and "samples_per_s" in r]
-    steady = lines[1:] or lines
-
-    def median(key: str) -> float | None:
-        v = [r[key] for r in steady if isinstance(r.get(key), (int, float))]
-        return float(np.median(v)) if v else None
-    step_all = [r["step_time_s"] for r in steady if isinstance(r.get("step_time_s"), (int, float))]
-    step_s, host_s, disp_s = (float(np.median(step_all)) if step_all else None), median("host_batch_s"), \
-        median("dispatch_s")
-    return {"kind": "train_run", "substrate": a.substrate, "scale": cfg.scale, "stage": a.stage,
-            "batch": a.batch, "accum": a.accum, "samples_per_s": median("samples_per_s"), "mfu": median("mfu"),
-            "tflops": median("tflops"), "step_ms": step_s * 1e3 if step_s is not None else None,
-            "host_batch_ms": host_s * 1e3 if host_s is not None else None,
-            "dispatch_ms": disp_s * 1e3 if disp_s is not None else None,
-            "data_on_device": meta.get("data_on_device"), "host_kernel": platform.release(),
-            # the spread over the run: a steady device gives a narrow one
-            "step_ms_p10_p90": [float(np.percentile(step_all, q)) * 1e3 for q in (10, 90)] if step_all else None,
-            "steps": meta["step"], "train_minutes": meta["train_minutes"],
-            "final_loss": lines[-1]["loss"] if lines else None, "params_m": n_params / 1e6,
-            "compute_dtype": cfg.compute_dtype, "device": jax.devices()[0].device_kind,
-            "devices": jax.device_count(), "processes": jax.process_count(), "date": time.strftime("%Y-%m-%d"),
-            "git_commit": paths.git_commit(), "command": a.command}
 
 
 def quick_eval(a: argparse.Namespace, run: Run, step: int, params, cfg, meta: dict) -> dict:
@@ -517,139 +488,6 @@ def quick_eval(a: argparse.Namespace, run: Run, step: int, params, cfg, meta: di
     return rec
 
 
-# ----------------------------------------------------------------------------- bench
-
-def bench(argv: list[str]) -> list[dict]:
-    """Throughput on synthetic batches (no demos needed): one record per batch size."""
-    p = argparse.ArgumentParser(prog="train.py bench")
-    p.add_argument("--substrate", default="effvla", choices=policy.SUBSTRATES)
-    p.add_argument("--scale", default="sim")
-    p.add_argument("--stage", default="B", choices=["A", "B"])
-    p.add_argument("--batches", default="64", help="comma list of global batch sizes to try (OOM recorded)")
-    p.add_argument("--accum", type=int, default=1)
-    p.add_argument("--steps", type=int, default=10, help="timed steps after 2 warm-up steps")
-    p.add_argument("--fsdp", action="store_true")
-    p.add_argument("--scan-layers", action="store_true")
-    p.add_argument("--attn-impl", default=None)
-    p.add_argument("--compute-dtype", default=None)
-    p.add_argument("--peak-tflops", type=float, default=None)
-    p.add_argument("--record", default=None, help="append one JSON line per batch size here")
-    p.add_argument("--full-vocab", action="store_true",
-                   help="the full Qwen2.5 vocabulary instead of the scale's reduced one (sim: effvla_jax/vocab.py)")
-    p.add_argument("--tag", default=None, help="a label stored in each record (e.g. 'pair' for --barrier runs)")
-    p.add_argument("--feed", default="device", choices=["device", "host", "table"],
-                   help="device: one batch kept on the device (the step alone); host: batches prepared and sent "
-                        "each step (--data-on-device off); table: gathered from a frame table on the device")
-    p.add_argument("--frames", type=int, default=16384, help="--feed host|table: random frames to draw from")
-    p.add_argument("--barrier", default=None, metavar="DIR:N",
-                   help="after warm-up, wait until N processes have reached DIR before timing, so that benches "
-                        "sharing one GPU time the same seconds (bench/train_session.sh bench:sim:pair)")
-    a = p.parse_args(argv)
-    barrier = TB.parse_barrier(a.barrier)
-    dt_name = a.compute_dtype or ("bfloat16" if on_gpu() else "float32")
-    cfg = TB.synthetic_config(a.substrate, a.scale, dt_name, a.scan_layers, a.attn_impl, a.full_vocab)
-    mask = TS.stage_mask(a.stage)
-    peak = peak_flops(a.peak_tflops)
-    recs = []
-    for B in [int(x) for x in a.batches.split(",")]:
-        rec: dict[str, Any] = {"substrate": a.substrate, "scale": cfg.scale, "stage": a.stage, "batch": B,
-                               "accum": a.accum, "devices": jax.local_device_count(),
-                               "scan_layers": a.scan_layers, "attn_impl": a.attn_impl or "xla",
-                               "device": jax.devices()[0].device_kind, "compute_dtype": dt_name, "fsdp": a.fsdp,
-                               "vocab_size": cfg.language.vocab_size, "date": time.strftime("%Y-%m-%d"),
-                               "git_commit": paths.git_commit(), "command": "python train.py bench " + " ".join(argv),
-                               **({"tag": a.tag} if a.tag else {}), **({"feed": a.feed} if a.feed != "device" else {})}
-        try:
-            fn, params, opt_state, feed, flops = TB.bench_feed(a.feed, cfg, B, a.accum, a.fsdp, mask, a.frames)
-            rec["params_m"] = policy.count_params(params) / 1e6     # before the timed steps donate the buffers
-            rec.update(TB.time_feed(fn, params, opt_state, feed, a.steps, barrier, f"b{B}"))
-            dt = rec["step_ms"] / 1e3
-            rec.update(fits=True, samples_per_s=B / dt, flops_per_step=flops,
-                       tflops=flops / dt / 1e12 if flops else None,
-                       mfu=flops / dt / peak if flops and peak else None)
-            try:
-                ms = jax.devices()[0].memory_stats() or {}
-                rec["peak_mem_gb"] = ms.get("peak_bytes_in_use", 0) / 2**30 or None
-            except Exception:  # noqa: BLE001
-                pass
-        except Exception as e:  # noqa: BLE001 - OOM is a result here, not a crash
-            if barrier and "barrier_wait_s" not in rec:
-                TB.arrive_at_barrier(barrier[0], f"b{B}")
-            msg = str(e)
-            if "RESOURCE_EXHAUSTED" not in msg and "out of memory" not in msg.lower():
-                raise
-            rec.update(fits=False, error=msg.splitlines()[0][:300], samples_per_s=None, mfu=None)
-        finally:
-            params = opt_state = feed = fn = None     # free the device buffers before the next size
-            gc.collect()
-        print(json.dumps(rec), flush=True)
-        recs.append(rec)
-        if a.record:
-            Path(a.record).parent.mkdir(parents=True, exist_ok=True)
-            with open(a.record, "a") as f:
-                f.write(json.dumps(rec) + "\n")
-        jax.clear_caches()
-    return recs
-
-
-def record_success(argv: list[str]) -> dict:
-    """Join a trained checkpoint's meta with an eval summary into one policy_success.jsonl record."""
-    p = argparse.ArgumentParser(prog="train.py record-success")
-    p.add_argument("--ckpt", required=True, help="the evaluated checkpoint (RUN/final)")
-    p.add_argument("--summary", required=True,
-                   help="eval.py --out JSON of one suite, a LIBERO-Plus grid, or a --protocol libero-plus run "
-                        "(recorded once every planned reference task has run)")
-    p.add_argument("--suite", required=True)
-    p.add_argument("--out", default="bench/results/policy_success.jsonl")
-    p.add_argument("--expect-episodes", type=int, default=None,
-                   help="append nothing while the (resumable) eval holds fewer episodes than this")
-    a = p.parse_args(argv)
-    _, cfg, meta = checkpoint.load(a.ckpt)
-    summ = json.loads(Path(a.summary).read_text())
-    reference = summ.get("protocol") == "libero-plus"      # one episode per reference task, pooled by task count
-    episodes = summ["tasks"] if reference else summ["episodes"]
-    expect = summ["tasks_planned"] if reference else a.expect_episodes
-    if expect and episodes < expect:
-        print(f"[record-success] {a.summary}: {episodes} of {expect} {'tasks' if reference else 'episodes'} so far; "
-              "run the eval again to finish it (nothing recorded)", file=sys.stderr)
-        return {}
-    p_hat = summ["success_rate"]
-    rec = {"substrate": cfg.substrate, "scale": cfg.scale, "suite": a.suite, "episodes": episodes,
-           "success_rate": p_hat,
-           "se": summ.get("se", math.sqrt(p_hat * (1 - p_hat) / episodes) if reference and episodes else None),
-           "train_minutes": meta.get("train_minutes"), "train_steps": meta.get("step"),
-           "batch": meta.get("train", {}).get("batch"), "data": meta.get("train", {}).get("data"),
-           "seed": meta.get("train", {}).get("seed"), "backbone": meta.get("backbone"),
-           "device": jax.devices()[0].device_kind, "ckpt": str(a.ckpt), "eval_run": summ.get("run_dir"),
-           "date": time.strftime("%Y-%m-%d"), "git_commit": paths.git_commit(),
-           "command": summ.get("command"), "train_command": meta.get("command")}
-    if reference:
-        rec.update(protocol="libero-plus", ref_suites=summ["suites"], by_axis=summ["by_axis"],
-                   by_axis_tasks=summ["by_axis_tasks"])
-    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-    with open(a.out, "a") as f:
-        f.write(json.dumps(rec) + "\n")
-    print(json.dumps(rec))
-    return rec
-
-
-def cast_ckpt(argv: list[str]) -> Path:
-    """A checkpoint's params in another dtype (bfloat16: half the bytes, to carry a trained backbone)."""
-    p = argparse.ArgumentParser(prog="train.py cast-ckpt")
-    p.add_argument("--ckpt", required=True, help="checkpoint directory or run directory (its final/)")
-    p.add_argument("--out", required=True, help="the new checkpoint directory")
-    p.add_argument("--dtype", default="bfloat16", choices=["bfloat16", "float32"])
-    a = p.parse_args(argv)
-    try:
-        src = checkpoint.resolve(a.ckpt)
-        out = checkpoint.cast(src, a.out, a.dtype)
-    except (OSError, ValueError) as e:
-        raise SystemExit(f"train.py cast-ckpt: {e}") from None
-    mb = sum(f.stat().st_size for f in out.iterdir()) / 2**20
-    print(f"[cast-ckpt] {src} -> {out} ({a.dtype}, {mb:.1f} MiB)", file=sys.stderr)
-    return out
-
-
 def main(argv: list[str] | None = None) -> Any:
     argv = sys.argv[1:] if argv is None else argv
     from mjx_tasks.assets.paths import enable_jax_cache
@@ -659,11 +497,11 @@ def main(argv: list[str] | None = None) -> Any:
         from mjx_tasks.expert import demos
         return demos.main(argv[1:])
     if argv and argv[0] == "bench":
-        return bench(argv[1:])
+        return TB.main(argv[1:])
     if argv and argv[0] == "record-success":
-        return record_success(argv[1:])
+        return TR.record_success(argv[1:])
     if argv and argv[0] == "cast-ckpt":
-        return cast_ckpt(argv[1:])
+        return TR.cast_ckpt(argv[1:])
     return train(parse_args(argv))
 
 

@@ -1,9 +1,13 @@
 """The synthetic train step that `train.py bench` times and bench/train_trace.py profiles: random init
 params, fake observations (or random demo-sized frames fed as training feeds them: `bench_feed`), fp32
 masters, and XLA's FLOP count for MFU. Also the file barrier that lets several bench processes sharing one
-GPU time the same seconds (bench/train_session.sh bench:sim:pair)."""
+GPU time the same seconds (bench/train_session.sh bench:sim:pair). `main` is `python train.py bench`:
+throughput and MFU of that step per batch size, one record each (an out-of-memory size is a record too)."""
 from __future__ import annotations
 
+import argparse
+import gc
+import json
 import os
 import time
 from pathlib import Path
@@ -17,8 +21,10 @@ from effvla_jax import optim, policy, scales
 from effvla_jax import train_data as TD
 from effvla_jax import train_step as TS
 from effvla_jax.heads import fast as fh
+from effvla_jax.latency import git_commit
 from effvla_jax.train_data import ActionNorm, Batcher, fast_ids_host
 from effvla_jax.train_feed import device_table, step_feed
+from effvla_jax.train_run import on_gpu, peak_flops
 
 
 def flops_per_step(cfg: policy.PolicyConfig, opt_cfg: optim.AdamWConfig, mask: Any, aug: TS.AugmentConfig,
@@ -94,6 +100,11 @@ def bench_feed(kind: str, cfg: policy.PolicyConfig, batch_size: int, accum: int,
     return fn, params, opt_state, step_feed(batcher, table, sh), flops
 
 
+def tree_gib(tree: Any) -> float:
+    """Bytes of a pytree's arrays, in GiB."""
+    return sum(int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize for x in jax.tree.leaves(tree)) / 2**30
+
+
 def parse_barrier(spec: str | None) -> tuple[Path, int] | None:
     """--barrier DIR:N -> (DIR, N)."""
     if spec is None:
@@ -144,3 +155,78 @@ def time_feed(fn: Any, params: Any, opt_state: Any, feed: Any, steps: int,
     jax.block_until_ready(m)
     rec.update(step_ms=(time.perf_counter() - t0) / steps * 1e3, loss=float(m["loss"]))
     return rec
+
+
+def main(argv: list[str]) -> list[dict]:
+    """Throughput on synthetic batches (no demos needed): one record per batch size."""
+    p = argparse.ArgumentParser(prog="train.py bench")
+    p.add_argument("--substrate", default="effvla", choices=policy.SUBSTRATES)
+    p.add_argument("--scale", default="sim")
+    p.add_argument("--stage", default="B", choices=["A", "B"])
+    p.add_argument("--batches", default="64", help="comma list of global batch sizes to try (OOM recorded)")
+    p.add_argument("--accum", type=int, default=1)
+    p.add_argument("--steps", type=int, default=10, help="timed steps after 2 warm-up steps")
+    p.add_argument("--fsdp", action="store_true")
+    p.add_argument("--scan-layers", action="store_true")
+    p.add_argument("--attn-impl", default=None)
+    p.add_argument("--compute-dtype", default=None)
+    p.add_argument("--peak-tflops", type=float, default=None)
+    p.add_argument("--record", default=None, help="append one JSON line per batch size here")
+    p.add_argument("--full-vocab", action="store_true",
+                   help="the full Qwen2.5 vocabulary instead of the scale's reduced one (sim: effvla_jax/vocab.py)")
+    p.add_argument("--tag", default=None, help="a label stored in each record (e.g. 'pair' for --barrier runs)")
+    p.add_argument("--feed", default="device", choices=["device", "host", "table"],
+                   help="device: one batch kept on the device (the step alone); host: batches prepared and sent "
+                        "each step (--data-on-device off); table: gathered from a frame table on the device")
+    p.add_argument("--frames", type=int, default=16384, help="--feed host|table: random frames to draw from")
+    p.add_argument("--barrier", default=None, metavar="DIR:N",
+                   help="after warm-up, wait until N processes have reached DIR before timing, so that benches "
+                        "sharing one GPU time the same seconds (bench/train_session.sh bench:sim:pair)")
+    a = p.parse_args(argv)
+    barrier = parse_barrier(a.barrier)
+    dt_name = a.compute_dtype or ("bfloat16" if on_gpu() else "float32")
+    cfg = synthetic_config(a.substrate, a.scale, dt_name, a.scan_layers, a.attn_impl, a.full_vocab)
+    mask = TS.stage_mask(a.stage)
+    peak = peak_flops(a.peak_tflops)
+    recs = []
+    for B in [int(x) for x in a.batches.split(",")]:
+        rec: dict[str, Any] = {"substrate": a.substrate, "scale": cfg.scale, "stage": a.stage, "batch": B,
+                               "accum": a.accum, "devices": jax.local_device_count(),
+                               "scan_layers": a.scan_layers, "attn_impl": a.attn_impl or "xla",
+                               "device": jax.devices()[0].device_kind, "compute_dtype": dt_name, "fsdp": a.fsdp,
+                               "vocab_size": cfg.language.vocab_size, "date": time.strftime("%Y-%m-%d"),
+                               "git_commit": git_commit(), "command": "python train.py bench " + " ".join(argv),
+                               **({"tag": a.tag} if a.tag else {}), **({"feed": a.feed} if a.feed != "device" else {})}
+        try:
+            fn, params, opt_state, feed, flops = bench_feed(a.feed, cfg, B, a.accum, a.fsdp, mask, a.frames)
+            rec["params_m"] = policy.count_params(params) / 1e6     # before the timed steps donate the buffers
+            # what the step holds before activations: fp32 masters, AdamW's two moments (frozen parts: none)
+            rec["params_gb"], rec["opt_state_gb"] = tree_gib(params), tree_gib(opt_state)
+            rec.update(time_feed(fn, params, opt_state, feed, a.steps, barrier, f"b{B}"))
+            dt = rec["step_ms"] / 1e3
+            rec.update(fits=True, samples_per_s=B / dt, flops_per_step=flops,
+                       tflops=flops / dt / 1e12 if flops else None,
+                       mfu=flops / dt / peak if flops and peak else None)
+            try:
+                ms = jax.devices()[0].memory_stats() or {}
+                rec["peak_mem_gb"] = ms.get("peak_bytes_in_use", 0) / 2**30 or None
+            except Exception:  # noqa: BLE001
+                pass
+        except Exception as e:  # noqa: BLE001 - OOM is a result here, not a crash
+            if barrier and "barrier_wait_s" not in rec:
+                arrive_at_barrier(barrier[0], f"b{B}")
+            msg = str(e)
+            if "RESOURCE_EXHAUSTED" not in msg and "out of memory" not in msg.lower():
+                raise
+            rec.update(fits=False, error=msg.splitlines()[0][:300], samples_per_s=None, mfu=None)
+        finally:
+            params = opt_state = feed = fn = None     # free the device buffers before the next size
+            gc.collect()
+        print(json.dumps(rec), flush=True)
+        recs.append(rec)
+        if a.record:
+            Path(a.record).parent.mkdir(parents=True, exist_ok=True)
+            with open(a.record, "a") as f:
+                f.write(json.dumps(rec) + "\n")
+        jax.clear_caches()
+    return recs

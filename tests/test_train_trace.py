@@ -6,6 +6,7 @@ import json
 import os
 import sys
 
+import jax
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -29,6 +30,22 @@ def test_bench_and_trace_record_the_same_step(tmp_path):
     assert t["device_events"] == 0 and t["device_busy_ms_per_step"] == 0.0       # CPU: no CUPTI kernels
     assert t["flops_per_step"] == pytest.approx(b["flops_per_step"])             # one config, one step
     assert {"by_kind_ms_per_step", "top_hlo_ops_ms_per_step", "kernels_per_step"} <= set(t)
+
+
+def test_bench_records_the_memory_of_params_and_optimiser_by_stage():
+    """Issue 24 item 4 asks for params + optimiser memory: fp32 masters, and AdamW's two moments only where
+    the stage trains (stage A: the head and projector)."""
+    from effvla_jax import policy, train_bench
+
+    common = ["bench", "--substrate", "effvla", "--scale", "tiny", "--batches", "2", "--steps", "1"]
+    [b] = train.main(common)
+    [a] = train.main(common + ["--stage", "A"])
+    params = policy.create(jax.random.PRNGKey(0), train_bench.synthetic_config("effvla", "tiny", "float32"))
+    n = policy.count_params(params)
+    assert b["params_gb"] == a["params_gb"] == pytest.approx(4 * n / 2**30)
+    assert b["opt_state_gb"] == pytest.approx(2 * b["params_gb"], rel=1e-3)          # m and v (+ a step count)
+    head = sum(policy.count_params(params[k]) for k in params if k not in ("vision", "language"))
+    assert a["opt_state_gb"] == pytest.approx(2 * 4 * head / 2**30, rel=1e-3) and head < n / 2
 
 
 def test_trace_refuses_bad_sizes():

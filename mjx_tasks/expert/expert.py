@@ -22,6 +22,7 @@ import numpy as np
 
 from mjx_tasks.expert import geom_jax as G
 from mjx_tasks.expert import plan as P
+from mjx_tasks.expert import joint_primitives as jprim
 from mjx_tasks.expert import primitives as prim
 from mjx_tasks.sim.policy import PolicySpec
 from mjx_tasks.sim.precision import full_f32
@@ -82,7 +83,7 @@ def world_step_verbose(tb: prim.Tables, ps: ExpertState, raw: dict[str, jax.Arra
     holds_now = holds[sub]
     # The primitives in kind order (expert_plan.NONE, PICK, ...); INSERT, the one with heavy box queries,
     # only where the plan has such a row (a static choice: the tables are constants of the trace).
-    kinds = (prim.pick, prim.pull, prim.push, prim.twist, prim.door) + ((prim.insert,) if tb.has_insert else ())
+    kinds = (prim.pick, jprim.pull, jprim.push, jprim.twist, jprim.door) + ((prim.insert,) if tb.has_insert else ())
     cmds = [prim.idle(tb, ps, ob)] + [f(tb, row, ps, ob, holds_now) for f in kinds]
     cmds = [c if c.latch.goal is not None else c._replace(latch=c.latch._replace(goal=ps.goal)) for c in cmds]
     kind = jnp.where(idle, P.NONE, row["kind"])

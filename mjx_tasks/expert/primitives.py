@@ -1,5 +1,7 @@
 """The expert's manipulation primitives: per phase, a target pose, a gripper command and the conditions
-to advance or restart. Pure JAX over one world (vmapped by mjx_tasks.expert.expert).
+to advance or restart. Pure JAX over one world (vmapped by mjx_tasks.expert.expert). PICK and INSERT are
+here with what every primitive shares (tables, observation, command, path, grasp choice); PULL, PUSH,
+TWIST and DOOR, on articulated objects, are in mjx_tasks.expert.joint_primitives.
 
 Every primitive returns a `Cmd` for the world's current phase and the values it latches (`Latch`):
 the grasp candidate chosen on entering the approach, the eef position on entering a grasp / release,
@@ -12,13 +14,6 @@ searches the scene's boxes for (`goal`: where the object goes in, where the push
         6 release  7 retreat
         Of the grasp candidates, those that keep the wrist within the arm's comfortable reach (reach.py)
         at the grasp and at the place win.
-  PULL  0 pre-grasp (6 cm in front of the handle, gripper horizontal)  1 insert  2 close  3 pull
-        (a carrot 5 cm ahead of the moving handle)  4 release  5 retreat
-  PUSH  0 pre-push (closed fingers 10 cm in front of the handle, pointing down and 30 degrees toward the
-        drawer so the fingertips lead the palm)  1 push  2 retreat
-  TWIST 0 approach  1 descend  2 close (on the knob's fin)  3 twist (about the joint axis)  4 release  5 retreat
-  DOOR  0 pre-push (beside the door face that must advance)  1 push (a carrot 0.3 rad ahead along the
-        door's arc)  2 retreat
   INSERT (into a cavity under a roof, e.g. a microwave) 0-3 as PICK, with the grasp whose hand trails the
         object furthest (`expert_geometry.hand_lead`)  4 carry (to the entry, in front of the opening)  5 lower (the
         object 2 cm over the cavity floor)  6 insert (horizontally, to the deepest point where the hand
@@ -177,19 +172,19 @@ class Cmd(NamedTuple):
     latch: Latch
 
 
-def _f(x) -> jax.Array:
+def f32(x) -> jax.Array:
     return jnp.asarray(x, jnp.float32)
 
 
-def _pick_phase(phase: jax.Array, options: list) -> jax.Array:
+def by_phase(phase: jax.Array, options: list) -> jax.Array:
     """options[phase] (phase clipped to the list)."""
     idx = jnp.clip(phase, 0, len(options) - 1)
     return jnp.select([idx == i for i in range(len(options))], [jnp.asarray(o) for o in options])
 
 
-def _cmd(phase, targets, rots, grips, vmaxes, advances, fails, latch) -> Cmd:
-    return Cmd(_pick_phase(phase, targets), _pick_phase(phase, rots), _f(_pick_phase(phase, grips)),
-               _f(_pick_phase(phase, vmaxes)), _pick_phase(phase, advances), _pick_phase(phase, fails), latch)
+def phase_cmd(phase, targets, rots, grips, vmaxes, advances, fails, latch) -> Cmd:
+    return Cmd(by_phase(phase, targets), by_phase(phase, rots), f32(by_phase(phase, grips)),
+               f32(by_phase(phase, vmaxes)), by_phase(phase, advances), by_phase(phase, fails), latch)
 
 
 def path_target(eef: jax.Array, goal: jax.Array, rot_err: jax.Array, near: float = 0.02) -> jax.Array:
@@ -209,15 +204,15 @@ def path_target(eef: jax.Array, goal: jax.Array, rot_err: jax.Array, near: float
 def idle(tb: Tables, ps, ob: Obs) -> Cmd:
     latch = Latch(ps.cand, ps.anchor, ps.offset, ps.height, ps.rot)
     f = jnp.zeros((), bool)
-    return Cmd(ob.eef, ob.R, _f(OPEN), _f(0.0), f, f, latch)
+    return Cmd(ob.eef, ob.R, f32(OPEN), f32(0.0), f, f, latch)
 
 
-def _stalled(ps, ob: Obs) -> jax.Array:
+def stalled(ps, ob: Obs) -> jax.Array:
     """The eef barely moved last step (pressing on something)."""
     return (ps.timer > 3) & (jnp.linalg.norm(ob.eef - ps.prev) < 0.0015)
 
 
-def _choose(tb: Tables, r: dict, ps, ob: Obs, xb: jax.Array, Rb: jax.Array, lead_dir: jax.Array | None = None
+def choose_grasp(tb: Tables, r: dict, ps, ob: Obs, xb: jax.Array, Rb: jax.Array, lead_dir: jax.Array | None = None
             ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Grasp candidates in the world: (positions [K, 3], finger axes [K, 3], best index) - best by the
     plan's cost, the yaw change from the current gripper, probe points of the open hand that would sit
@@ -254,7 +249,7 @@ def _overreach(tb: Tables, r: dict, ob: Obs, cw: jax.Array, xb: jax.Array) -> ja
 
 
 def _surface(tb: Tables, ob: Obs, ignore: jax.Array, xy: jax.Array, radius, below=jnp.inf) -> jax.Array:
-    return G.surface_height(ob.box_c, ob.box_half, ignore, xy, radius, _f(tb.floor), below)
+    return G.surface_height(ob.box_c, ob.box_half, ignore, xy, radius, f32(tb.floor), below)
 
 
 def _target_point(r: dict, ob: Obs) -> jax.Array:
@@ -300,7 +295,7 @@ class _Grasp(NamedTuple):
 def _grasp(tb: Tables, r: dict, ps, ob: Obs, lead_dir: jax.Array | None = None) -> _Grasp:
     phase, entry = ps.phase, ps.timer == 0
     xi, Ri = ob.xpos[r["body"]], ob.xmat[r["body"]]
-    cw, ca, best = _choose(tb, r, ps, ob, xi, Ri, lead_dir)
+    cw, ca, best = choose_grasp(tb, r, ps, ob, xi, Ri, lead_dir)
     cand = jnp.where((phase == 0) & entry, best, ps.cand)
     gpos, gaxis = cw[cand], ca[cand]
     Rg = G.grip_frame(gaxis, DOWN, tb.home, tb.site_finger, tb.site_approach)
@@ -341,7 +336,7 @@ def _grasp_phases(ps, ob: Obs, gr: _Grasp, anchor: jax.Array, height: jax.Array)
     aligned = gr.rot_err < ALIGNED
     f = jnp.zeros((), bool)
     adv = [(near(gr.hover, 0.012) & aligned & (t >= 2)) | (t >= 80),
-           near(gr.gpos, 0.006) | (_stalled(ps, ob) & (t > 4)) | (t >= 40),
+           near(gr.gpos, 0.006) | (stalled(ps, ob) & (t > 4)) | (t >= 40),
            t >= CLOSE_STEPS,
            (ob.eef[2] >= height - 0.01) | (t >= 40)]
     # The finger gap cannot tell a thin rim (3-5 mm) from nothing (closing fingers creep toward 0): the
@@ -374,7 +369,7 @@ def pick(tb: Tables, r: dict, ps, ob: Obs, holds: jax.Array) -> Cmd:
     near = lambda p, tol: jnp.linalg.norm(ob.eef - p) < tol  # noqa: E731
     targets, rots, grips, vmax, adv, fails = _grasp_phases(ps, ob, gr, anchor, height)
     adv += [((jnp.linalg.norm(ob.eef[:2] - place_xy) < 0.008) & (t >= 2)) | (t >= 100),
-            (ob.eef[2] <= place_z + 0.004) | (_stalled(ps, ob) & (t > 3)) | (t >= 50),
+            (ob.eef[2] <= place_z + 0.004) | (stalled(ps, ob) & (t > 3)) | (t >= 50),
             t >= RELEASE_STEPS,
             near(anchor + jnp.array([0.0, 0.0, 0.10]), 0.02) | (t >= 25)]
     f = jnp.zeros((), bool)
@@ -383,7 +378,7 @@ def pick(tb: Tables, r: dict, ps, ob: Obs, holds: jax.Array) -> Cmd:
     grips += [CLOSE, CLOSE, OPEN, OPEN]
     lower_speed = jnp.where(ob.eef[2] - place_z > 0.05, 0.05, 0.02)
     vmax += [0.04, lower_speed, 0.02, 0.04]
-    return _cmd(phase, targets, rots + [gr.held] * 4, grips, vmax, adv, fails,
+    return phase_cmd(phase, targets, rots + [gr.held] * 4, grips, vmax, adv, fails,
                 Latch(gr.cand, anchor, gr.offset, height, gr.held))
 
 
@@ -475,13 +470,13 @@ def insert(tb: Tables, r: dict, ps, ob: Obs, holds: jax.Array) -> Cmd:
     push_err = G.rotation_error(Rp, ob.R)
     targets, rots, grips, vmax, adv, fails = _grasp_phases(ps, ob, gr, anchor, height)
     adv += [at_xy(start_xy) | (t >= 100),
-            (ob.eef[2] <= z_in + 0.004) | (_stalled(ps, ob) & (t > 3)) | (t >= 50),
-            at_xy(place_xy) | (_stalled(ps, ob) & (t > 3)) | (t >= 80),
-            (ob.eef[2] <= place_z + 0.004) | (_stalled(ps, ob) & (t > 3)) | (t >= 30),
+            (ob.eef[2] <= z_in + 0.004) | (stalled(ps, ob) & (t > 3)) | (t >= 50),
+            at_xy(place_xy) | (stalled(ps, ob) & (t > 3)) | (t >= 80),
+            (ob.eef[2] <= place_z + 0.004) | (stalled(ps, ob) & (t > 3)) | (t >= 30),
             t >= RELEASE_STEPS,
             near(rise, 0.02) | (t >= 25),
             (near(pre, 0.012) & (push_err < ALIGNED) & (t >= 2)) | (t >= 100),
-            near(goal, 0.008) | (_stalled(ps, ob) & (t > 5)) | (t >= 80),
+            near(goal, 0.008) | (stalled(ps, ob) & (t > 5)) | (t >= 80),
             near(back, 0.02) | (t >= 25)]
     f = jnp.zeros((), bool)
     fails += [gr.slip > 0.04] * 4 + [f] * 5
@@ -492,113 +487,5 @@ def insert(tb: Tables, r: dict, ps, ob: Obs, holds: jax.Array) -> Cmd:
     grips += [CLOSE] * 4 + [OPEN] * 2 + [CLOSE] * 3
     lower_speed = jnp.where(ob.eef[2] - z_in > 0.05, 0.05, 0.02)
     vmax += [0.04, lower_speed, 0.02, 0.02, 0.02, 0.04, 0.05, 0.02, 0.04]
-    return _cmd(phase, targets, rots, grips, vmax, adv, fails,
+    return phase_cmd(phase, targets, rots, grips, vmax, adv, fails,
                 Latch(gr.cand, anchor, gr.offset, height, gr.held, goal))
-
-
-def _joint_reached(r: dict, ob: Obs) -> jax.Array:
-    return r["jsign"] * (ob.qpos[r["jadr"]] - r["jgoal"]) >= 0.0
-
-
-def pull(tb: Tables, r: dict, ps, ob: Obs, holds: jax.Array) -> Cmd:
-    phase, t = ps.phase, ps.timer
-    entry = t == 0
-    xb, Rb = ob.xpos[r["body"]], ob.xmat[r["body"]]
-    handle, out = xb + Rb @ r["point"], Rb @ r["out_dir"]
-    Rg = G.grip_frame(Rb @ r["finger"], -out, tb.home, tb.site_finger, tb.site_approach)
-    anchor = jnp.where(entry & ((phase == 2) | (phase == 4)), ob.eef, ps.anchor)
-    pre, grasp = handle + 0.06 * out, handle + 0.004 * out
-    back = anchor + 0.08 * out + jnp.array([0.0, 0.0, 0.04])
-    near = lambda p, tol: jnp.linalg.norm(ob.eef - p) < tol  # noqa: E731
-    rot_err = G.rotation_error(Rg, ob.R)
-    aligned = rot_err < ALIGNED
-    done = _joint_reached(r, ob) | holds
-    f = jnp.zeros((), bool)
-    adv = [(near(pre, 0.015) & aligned & (t >= 2)) | (t >= 100),
-           near(grasp, 0.006) | (_stalled(ps, ob) & near(grasp, 0.03) & (t > 4)) | (t >= 40),
-           t >= CLOSE_STEPS, done | (t >= 60), t >= RELEASE_STEPS, near(back, 0.02) | (t >= 25)]
-    fails = [f, f, f, (jnp.linalg.norm(ob.eef - handle) > 0.04) | (ob.gap < EMPTY_GAP), f, f]
-    targets = [path_target(ob.eef, pre, rot_err), grasp, anchor, handle + 0.05 * out, anchor, back]
-    grips = [OPEN, OPEN, CLOSE, CLOSE, OPEN, OPEN]
-    vmax = [0.05, 0.03, 0.02, 0.03, 0.02, 0.04]
-    return _cmd(phase, targets, [Rg] * 6, grips, vmax, adv, fails, Latch(ps.cand, anchor, ps.offset, ps.height, ps.rot))
-
-
-def push(tb: Tables, r: dict, ps, ob: Obs, holds: jax.Array) -> Cmd:
-    phase, t = ps.phase, ps.timer
-    entry = t == 0
-    xb, Rb = ob.xpos[r["body"]], ob.xmat[r["body"]]
-    handle, out = xb + Rb @ r["point"], Rb @ r["out_dir"]
-    approach = G.normalize(np.cos(PUSH_PITCH) * DOWN - np.sin(PUSH_PITCH) * G.horizontal(out))
-    Rg = G.grip_frame(G.horizontal(jnp.cross(G.UP, out)), approach, tb.home, tb.site_finger, tb.site_approach)
-    anchor = jnp.where(entry & (phase == 2), ob.eef, ps.anchor)
-    pre = handle + 0.10 * out
-    near = lambda p, tol: jnp.linalg.norm(ob.eef - p) < tol  # noqa: E731
-    rot_err = G.rotation_error(Rg, ob.R)
-    aligned = rot_err < ALIGNED
-    f = jnp.zeros((), bool)
-    adv = [(near(pre, 0.015) & aligned & (t >= 2)) | (t >= 100), _joint_reached(r, ob) | holds | (t >= 60),
-           near(anchor + 0.10 * out, 0.02) | (t >= 25)]
-    targets = [path_target(ob.eef, pre, rot_err), handle - 0.04 * out, anchor + 0.10 * out]
-    return _cmd(phase, targets, [Rg] * 3, [CLOSE] * 3, [0.05, 0.03, 0.04], adv, [f, f, f],
-                Latch(ps.cand, anchor, ps.offset, ps.height, ps.rot))
-
-
-def twist(tb: Tables, r: dict, ps, ob: Obs, holds: jax.Array) -> Cmd:
-    phase, t = ps.phase, ps.timer
-    entry = t == 0
-    xb, Rb = ob.xpos[r["body"]], ob.xmat[r["body"]]
-    cw, ca, best = _choose(tb, r, ps, ob, xb, Rb)
-    cand = jnp.where((phase == 0) & entry, best, ps.cand)
-    gpos = cw[cand]
-    Rg = G.grip_frame(ca[cand], DOWN, tb.home, tb.site_finger, tb.site_approach)
-    hover = gpos + jnp.array([0.0, 0.0, HOVER])
-    anchor = jnp.where(entry & ((phase == 2) | (phase == 4)), ob.eef, ps.anchor)
-    axis = Rb @ r["hinge_axis"]
-    turn = G.rotation(axis, r["jsign"] * 0.3) @ ob.R
-    held = jnp.where(entry & (phase == 4), ob.R, ps.rot)
-    near = lambda p, tol: jnp.linalg.norm(ob.eef - p) < tol  # noqa: E731
-    rot_err = G.rotation_error(Rg, ob.R)
-    aligned = rot_err < ALIGNED
-    f = jnp.zeros((), bool)
-    # Twist on past the atom's threshold (within 0.2 rad of the goal, 0.15 past it): a knob released just
-    # over the threshold is nudged back under it by the opening fingers.
-    done = _joint_reached(r, ob) | (holds & (r["jsign"] * (ob.qpos[r["jadr"]] - r["jgoal"]) >= -0.2))
-    adv = [(near(hover, 0.012) & aligned & (t >= 2)) | (t >= 80),
-           near(gpos, 0.006) | (_stalled(ps, ob) & (t > 4)) | (t >= 40),
-           t >= CLOSE_STEPS, done, t >= RELEASE_STEPS, near(anchor + jnp.array([0.0, 0.0, 0.08]), 0.02) | (t >= 25)]
-    fails = [f, f, f, (t >= 40) | ((t >= 2) & (ob.gap < EMPTY_GAP)), f, f]
-    targets = [path_target(ob.eef, hover, rot_err), gpos, anchor, anchor, anchor, anchor + jnp.array([0.0, 0.0, 0.08])]
-    # Release and retreat command no rotation (the current one): the wrist lags the twist, and turning
-    # back to a latched orientation with the fin still between the fingers turns the knob back.
-    rots = [Rg, Rg, Rg, turn, ob.R, ob.R]
-    grips = [OPEN, OPEN, CLOSE, CLOSE, OPEN, OPEN]
-    vmax = [0.05, 0.025, 0.02, 0.02, 0.02, 0.04]
-    return _cmd(phase, targets, rots, grips, vmax, adv, fails, Latch(cand, anchor, ps.offset, ps.height, held))
-
-
-def door(tb: Tables, r: dict, ps, ob: Obs, holds: jax.Array) -> Cmd:
-    g = tb.grip
-    phase, t = ps.phase, ps.timer
-    entry = t == 0
-    xb, Rb = ob.xpos[r["body"]], ob.xmat[r["body"]]
-    p, hinge, axis = xb + Rb @ r["point"], xb + Rb @ r["hinge_pos"], Rb @ r["hinge_axis"]
-    normal = lambda x: G.horizontal(r["jsign"] * jnp.cross(axis, x - hinge))  # noqa: E731
-    n = normal(p)
-    ahead = hinge + G.rotation(axis, r["jsign"] * 0.3) @ (p - hinge)
-    na = normal(ahead)
-    low = jnp.array([0.0, 0.0, -0.03])
-    rot_for = lambda nn: G.grip_frame(G.horizontal(jnp.cross(G.UP, nn)), DOWN, tb.home, tb.site_finger,  # noqa: E731
-                                      tb.site_approach)
-    anchor = jnp.where(entry & (phase == 2), ob.eef, ps.anchor)
-    pre = p - (0.06 + g.hand_half_width) * n + low
-    near = lambda q, tol: jnp.linalg.norm(ob.eef - q) < tol  # noqa: E731
-    rot_err = G.rotation_error(rot_for(n), ob.R)
-    aligned = rot_err < ALIGNED
-    f = jnp.zeros((), bool)
-    back = anchor - 0.08 * n + jnp.array([0.0, 0.0, 0.03])
-    adv = [(near(pre, 0.015) & aligned & (t >= 2)) | (t >= 100), (holds & (t >= 2)) | (t >= 100),
-           near(back, 0.02) | (t >= 25)]
-    targets = [path_target(ob.eef, pre, rot_err), ahead - (g.hand_half_width - 0.005) * na + low, back]
-    return _cmd(phase, targets, [rot_for(n), rot_for(na), rot_for(n)], [CLOSE] * 3, [0.05, 0.03, 0.04], adv, [f, f, f],
-                Latch(ps.cand, anchor, ps.offset, ps.height, ps.rot))

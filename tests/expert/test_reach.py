@@ -72,7 +72,7 @@ def test_grasp_choice_keeps_the_far_bowl_within_reach():
     r = prim.row(tb, 0, 0)
     xb, Rb = ob.xpos[r["body"]], ob.xmat[r["body"]]
     ps = jax.tree_util.tree_map(lambda x: x[0], expert.initial_state(1))
-    cw, _, best = prim._choose(tb, r, ps, ob, xb, Rb)
+    cw, _, best = prim.choose_grasp(tb, r, ps, ob, xb, Rb)
     over = np.asarray(prim._overreach(tb, r, ob, cw, xb))
     ok = np.asarray(r["cand_ok"])
     assert over[ok].max() > 0.01, "some candidates of this state must be out of comfortable reach"
