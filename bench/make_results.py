@@ -277,6 +277,22 @@ def suite_order(suite: str) -> tuple:
 SuccessKey = tuple[str, str, str]           # (substrate, scale, training data [+ backbone])
 
 
+def record_seed(record: dict) -> int | None:
+    """The training seed of a success record: its `seed`, else the `--seed` of its train command (records
+    before 2026-12-25 lack the field), else train.py's default 0; None without a train command."""
+    if isinstance(record.get("seed"), int):
+        return record["seed"]
+    words = str(record.get("train_command") or "").split()
+    if not words:
+        return None
+    return int(words[words.index("--seed") + 1]) if "--seed" in words[:-1] else 0
+
+
+def seeds_cell(records: list[dict]) -> str:
+    seeds = sorted({s for s in map(record_seed, records) if s is not None})
+    return ", ".join(map(str, seeds)) if seeds else "-"
+
+
 def training_setting(record: dict) -> str:
     """A record's training data, and the backbone it started from if any (`train.py --backbone`): policies
     of different settings are different rows, never pooled."""
@@ -330,7 +346,7 @@ def render_substrates(rows: Rows | None, latency_rows: Rows, name: str = "policy
     has_plus = any(s.startswith("plus:") for s in suites)
     best = best_latency(latency_rows)
     header = ["substrate", "scale", "data", *(f"{s} %" for s in suites), *(["LIBERO-Plus pooled %"] if has_plus else []),
-              "latency ms", "train min", "train steps", "paper LIBERO-Plus % (l/l/l)", "records"]
+              "latency ms", "train min", "train steps", "seeds", "paper LIBERO-Plus % (l/l/l)", "records"]
     table = []
     for key in sorted(groups, key=row_order):
         recs = [r for _, r in groups[key]]
@@ -346,13 +362,14 @@ def render_substrates(rows: Rows | None, latency_rows: Rows, name: str = "policy
         steps = sorted({format_value(r.get("train_steps")) for r in recs})
         anchor = paper.plus_at_anchor(key[0])
         links = ", ".join(link(name, a, b) for a, b in line_runs([n for n, _ in groups[key]]))
-        table.append([*key, *cells, lat_text, ", ".join(minutes), ", ".join(steps),
+        table.append([*key, *cells, lat_text, ", ".join(minutes), ", ".join(steps), seeds_cell(recs),
                       "-" if anchor is None else f"{anchor:.1f}", links])
     lines = [title, "",
              f"Ours from [`{name}`](results/{name}) at the row's scale (`sim`: effvla_jax/scales.py); the paper's "
              f"column is its V = L = A = l model ({paper.HARDWARE}, bench/paper.py): compare orderings, not levels. "
              "One row per (substrate, scale, training data); cells: success % ± binomial SE sqrt(p(1-p)/n) in points "
-             "(episodes), episode-weighted over the row's records of that suite. `plus:<suite>`: the LIBERO-Plus grid of that suite; pooled: over all of them. "
+             "(episodes), episode-weighted over the row's records of that suite (of every seed listed: the SE is then the pooled "
+             "episodes', not the spread between seeds). `plus:<suite>`: the LIBERO-Plus grid of that suite; pooled: over all of them. "
              f"Latency: fastest bf16 batch-1 full-model record in [`{latency_name}`](results/{latency_name}) at the "
              "same (substrate, scale), on the success records' device unless named.", ""]
     if not table:
@@ -379,13 +396,16 @@ def render_readme_substrates(rows: Rows | None, latency_rows: Rows, name: str = 
     best = best_latency(latency_rows)
     # the reference protocol's column (eval.py --protocol libero-plus, pooled by task count) once a row has one
     has_ref = any(suite_of(r) == "libero-plus" for recs in groups.values() for _, r in recs)
+    # and a seeds column once a row pools more than one seed
+    has_seeds = any("," in seeds_cell([r for _, r in recs]) for recs in groups.values())
     # one LIBERO-Plus column per suite's grid: a pool over whichever grids a row has would set a row with
     # libero_object's grid (easier) beside one without it
     plus_suites = sorted({suite_of(r) for recs in groups.values() for _, r in recs
                           if suite_of(r).startswith("plus:")}, key=suite_order) or ["plus:libero_spatial"]
     header = ["substrate (`sim`)", "libero_spatial %", "libero_object %",
               *(f"LIBERO-Plus {s[len('plus:'):].removeprefix('libero_')} %" for s in plus_suites),
-              *(["LIBERO-Plus ref. protocol %"] if has_ref else []), "steps", "ms / chunk",
+              *(["LIBERO-Plus ref. protocol %"] if has_ref else []), "steps", *(["seeds"] if has_seeds else []),
+              "ms / chunk",
               "paper: LIBERO-Plus % / ms (l/l/l)"]
     table = []
     for key in sorted(groups, key=row_order):
@@ -399,6 +419,7 @@ def render_readme_substrates(rows: Rows | None, latency_rows: Rows, name: str = 
                       *(short_cell([r for r in recs if suite_of(r) == s]) for s in plus_suites),
                       *([short_cell(ref) + (f" ({', '.join(ref_suites)})" if ref_suites else "")] if has_ref else []),
                       ", ".join(sorted({format_value(r.get("train_steps")) for r in recs})),
+                      *([seeds_cell(recs)] if has_seeds else []),
                       "-" if lat is None else f"{lat:.2f}",
                       "-" if cell is None else f"{cell.plus_pct:.1f} / {paper.latency_text(cell)}"])
     if not table:

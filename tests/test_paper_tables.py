@@ -144,18 +144,18 @@ def test_substrate_table_computes_se_pools_plus_and_joins_latency(tmp_path: Path
     header = next(line for line in lines if line.startswith("| substrate"))
     assert header == ("| substrate | scale | data | libero_spatial % | libero_object % | plus:libero_spatial % | "
                       "plus:libero_object % | LIBERO-Plus pooled % | latency ms | train min | train steps | "
-                      "paper LIBERO-Plus % (l/l/l) | records |")
+                      "seeds | paper LIBERO-Plus % (l/l/l) | records |")
     eff = row(lines, "effvla", "sim", "-")
     assert eff[3] == "50.0 ± 2.24 (500)"                                    # sqrt(.25 / 500) = 2.24 points
     assert eff[4] == f"70.0 ± {100 * math.sqrt(0.21 / 500):.2f} (500)"      # episode-weighted pool
     assert eff[5:7] == ["40.0 ± 2.83 (300)", "20.0 ± 4.00 (100)"]
     assert eff[7] == f"35.0 ± {100 * math.sqrt(0.35 * 0.65 / 400):.2f} (400)"   # (120 + 20) / 400
     assert eff[8] == "4.00 ([latency.jsonl:2](results/latency.jsonl#L2))"  # same device beats faster elsewhere
-    assert eff[9:] == ["10", "-", "79.8", "[policy_success.jsonl:1-5](results/policy_success.jsonl#L1-L5)"]
+    assert eff[9:] == ["10", "-", "-", "79.8", "[policy_success.jsonl:1-5](results/policy_success.jsonl#L1-L5)"]
     oft = row(lines, "oft", "sim", "-")
     assert oft[3:5] == ["90.0 ± 3.00 (100)", "-"]
     assert oft[8] == "2.50 ([latency.jsonl:3](results/latency.jsonl#L3)) on GPU-B"
-    assert oft[10:] == ["2000", "79.0", "[policy_success.jsonl:6](results/policy_success.jsonl#L6)"]
+    assert oft[10:] == ["2000", "-", "79.0", "[policy_success.jsonl:6](results/policy_success.jsonl#L6)"]
     other = row(lines, "effvla", "sim", "expert:libero_spatial")              # not pooled with the first row
     assert other[3] == "90.0 ± 3.00 (100)" and other[-1].startswith("[policy_success.jsonl:8]")
     assert not any(line.startswith("| pi0") for line in lines)
@@ -224,6 +224,28 @@ def test_readme_block_adds_the_reference_protocol_column_once_a_row_has_one(tmp_
     full = section(make_results.render(tmp_path), "Substrates at `sim` scale")
     header = next(line for line in full if line.startswith("| substrate"))
     assert "| libero-plus % | latency ms |" in header and "LIBERO-Plus pooled" not in header
+
+
+def test_seeds_are_listed_per_row_and_the_readme_shows_them_once_a_row_pools_two(tmp_path: Path):
+    data = make_results.COMPARISON_DATA
+    old_style = {"train_command": "python train.py --substrate effvla --seed 1 --steps 5"}   # no `seed` field
+    write(tmp_path / "policy_success.jsonl", [
+        ok("effvla", "libero_spatial", 0.8, 500, data=data, train_steps=18700, seed=0),
+        ok("effvla", "libero_spatial", 0.9, 500, data=data, train_steps=18700, **old_style),
+        ok("oft", "libero_spatial", 0.5, 500, data=data, train_steps=18700, train_command="python train.py"),
+    ])
+    full = section(make_results.render(tmp_path), "Substrates at `sim` scale")
+    header = next(line for line in full if line.startswith("| substrate")).strip("| ").split(" | ")
+    rows = {line.split(" | ")[0].strip("| "): line.strip("| ").split(" | ") for line in full
+            if line.startswith("| effvla") or line.startswith("| oft")}
+    col = header.index("seeds")
+    assert rows["effvla"][col] == "0, 1" and rows["oft"][col] == "0"         # train.py's default seed
+    assert rows["effvla"][header.index("libero_spatial %")] == "85.0 ± 1.13 (1000)"  # pooled over both seeds
+    readme = tmp_path / "README.md"
+    readme.write_text(f"{make_results.README_BEGIN}\n{make_results.README_END}\n")
+    lines = [line for line in make_results.render_readme(tmp_path, readme).splitlines() if line.startswith("| ")]
+    assert "seeds" in lines[0].split(" | ")
+    assert make_results.record_seed({"command": "x"}) is None
 
 
 def test_readme_block_is_what_the_records_give():
