@@ -12,7 +12,7 @@ is in both, being the later copy of the whole results directory) and
   `_axis_DATE.csv` / `_tables_DATE.md` beside it; a summary no record points at (the expert's) keeps its stem;
 - gzips each run's training log to train_logs/RUN_DATA_DATE.jsonl.gz and the chain log to
   train_logs/chain_SUBSTRATES_DATE.log.
-DATA is the training data's suites without the `libero_` prefix (`so` for spatial + object in evals,
+A seed other than 0 adds `seedN` after DATA. DATA is the training data's suites without the `libero_` prefix (`so` for spatial + object in evals,
 `spatial_object` in train_logs, as the files before this script were named). A target that exists with other
 content stops the script in one line before anything is written (a log that only grew, as chain.log does from
 poll to poll, is kept at its longer copy). Then `python bench/make_results.py`.
@@ -56,7 +56,8 @@ def suites_of(data: str | None) -> list[str]:
 def eval_name(rec: dict) -> str:
     suites = suites_of(rec.get("data"))
     tag = "".join(s[0] for s in suites) if len(suites) > 1 else ""
-    parts = [rec["substrate"], str(rec["scale"]).replace("/", ""), tag, str(rec["suite"]).replace(":", "_")]
+    seed = f"seed{rec['seed']}" if rec.get("seed") not in (None, 0) else ""    # seed 0 as the names before seeds
+    parts = [rec["substrate"], str(rec["scale"]).replace("/", ""), tag, seed, str(rec["suite"]).replace(":", "_")]
     return "_".join(p for p in parts if p)
 
 
@@ -90,7 +91,8 @@ def plan(files: dict[str, bytes], results: Path, today: str) -> tuple[dict[Path,
             run = name[len("train_log_"):-len(".jsonl")]
             rec = by_ckpt_run.get(run)
             data_tag = "_".join(suites_of(rec.get("data"))) if rec else ""
-            stem = "_".join(p for p in (run, data_tag, date) if p)
+            seed = f"seed{rec['seed']}" if rec and rec.get("seed") not in (None, 0) else ""
+            stem = "_".join(p for p in (run, data_tag, seed, date) if p)
             writes[results / "train_logs" / f"{stem}.jsonl.gz"] = gzip.compress(data, compresslevel=9, mtime=0)
     chain = files.get("chain.log")
     # an earlier poll's chain.log (before any record named the substrate) is the start of one already filed

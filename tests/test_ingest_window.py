@@ -84,6 +84,21 @@ def test_a_window_is_filed_under_the_records_names_and_each_record_once(tmp_path
     assert ingest.main([str(early), "--results", str(results)]) == ({}, {})
 
 
+def test_a_second_seed_is_filed_beside_the_first(tmp_path: Path):
+    src, results, _ = window(tmp_path)
+    ingest.main([str(src), "--results", str(results)])
+    for name in ("policy_success.jsonl",):
+        recs = [{**r, "seed": 1} for r in ingest.jsonl((src / name).read_bytes())]
+        (src / name).write_bytes(lines(*recs))
+    (src / "results.tar.gz").unlink()
+    (src / "eval_oft_tf_r4_libero_spatial.json").write_text(json.dumps({"run_dir": recs[0]["eval_run"], "seed": 1}))
+    (src / "train_log_oft_tf_r4_sim.jsonl").write_bytes(lines({"step": 10, "loss": 0.4}))
+    fresh, appends = ingest.main([str(src), "--results", str(results)])
+    assert sorted(p.name for p in fresh) == ["oft_tf_r4_sim_so_seed1_libero_spatial_2026-12-25.json",
+                                             "oft_tf_r4_sim_spatial_object_seed1_2026-12-25.jsonl.gz"]
+    assert len(appends["policy_success.jsonl"]) == 2
+
+
 def test_a_target_with_other_content_stops_before_anything_is_written(tmp_path: Path):
     src, results, _ = window(tmp_path)
     (results / "evals").mkdir()
