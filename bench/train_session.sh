@@ -14,6 +14,7 @@
 #   bash bench/train_session.sh trace:sim      # the device time of a sim training step, EffVLA vs OFT
 #   bash bench/train_session.sh bench:sim:pair # two sim trainings on one GPU at once, against each alone
 #   bash bench/train_session.sh bench:sim:feed # the step fed from the device, the host, the frame table
+#   bash bench/train_session.sh bench:sim:members # 1, 2, 4 models stacked in one step (--members)
 # On-the-fly data (no demos:* parts, nothing on disk): DATA=expert:libero_spatial,expert:libero_object makes
 # train.py generate the expert demos in its own process (then the train part's time includes them).
 # Knobs (environment): DATA (default: the demo directories under $WORK/demos), SCALE (sim), BATCH (64),
@@ -65,6 +66,11 @@ for part in "$@"; do
           --tag pair --barrier /tmp/bench_pair:2 --record "$RESULTS/train.jsonl" &
       done
       wait ;;
+    # K models of one config stacked in one step against one (JAX only, ~3 min): whether two seeds, or two
+    # substrates of one architecture, train together faster than one after the other (train.py bench --members).
+    bench:sim:members)
+      python train.py bench --substrate "${FEED_SUBSTRATE:-effvla}" --scale sim --batches 64 --steps 100 --feed table \
+        --frames 65536 --members 1,2,4 --tag members --record "$RESULTS/train.jsonl" || exit 1 ;;
     # The training loop's data paths against the step alone (JAX only, ~3 min): one batch kept on the device,
     # batches prepared and sent by the host (--data-on-device off), gathered from a frame table (on).
     bench:sim:feed)

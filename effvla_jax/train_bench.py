@@ -61,18 +61,18 @@ SYNTHETIC_TOTAL_STEPS = 1000   # the LR schedule's length for synthetic steps (b
 
 
 def synthetic_step(cfg: policy.PolicyConfig, batch_size: int, accum: int, fsdp: bool, mask: Any,
-                   batch: dict | None = None, from_table: bool = False) -> tuple[Any, Any, Any, dict, float | None]:
+                   batch: dict | None = None, from_table: bool = False, members: int = 1
+                   ) -> tuple[Any, Any, Any, dict, float | None]:
     """(train step fn, params, optimiser state, device batch, FLOPs per step) on a synthetic batch of random
     init params and fake observations (or the host `batch` given): what `bench` times and
-    bench/train_trace.py profiles. `from_table`: the step gathers its batch from a frame table."""
+    bench/train_trace.py profiles. `from_table`: the step gathers its batch from a frame table. `members`:
+    that many models (inits of seeds 0..K-1) stacked and stepped together (train_step.make_train_step)."""
+    if members > 1:
+        return stacked_step(cfg, batch_size, accum, mask, members, batch, from_table)
     params = policy.create(jax.random.PRNGKey(0), cfg)
     opt_state = optim.init(params, mask)
     if batch is None:
-        batch = {k: np.asarray(v) for k, v in policy.fake_obs(cfg, batch_size).items()}
-        batch["actions"] = np.random.default_rng(0).uniform(-1, 1, (batch_size, cfg.chunk, cfg.action_dim)
-                                                            ).astype(np.float32)
-        if cfg.substrate == "fast":
-            batch["fast_tokens"], batch["fast_mask"] = fast_ids_host(cfg, batch["actions"])
+        batch = synthetic_batch(cfg, batch_size)
     mesh = TS.make_mesh()
     shard = TS.shardings(mesh, params, opt_state, batch, fsdp=fsdp)
     params, opt_state = jax.device_put(params, shard[0]), jax.device_put(opt_state, shard[1])
@@ -83,21 +83,62 @@ def synthetic_step(cfg: policy.PolicyConfig, batch_size: int, accum: int, fsdp: 
     return fn, params, opt_state, jax.device_put(batch, shard[2]), flops
 
 
+def synthetic_batch(cfg: policy.PolicyConfig, batch_size: int) -> dict:
+    batch = {k: np.asarray(v) for k, v in policy.fake_obs(cfg, batch_size).items()}
+    batch["actions"] = np.random.default_rng(0).uniform(-1, 1, (batch_size, cfg.chunk, cfg.action_dim)
+                                                        ).astype(np.float32)
+    if cfg.substrate == "fast":
+        batch["fast_tokens"], batch["fast_mask"] = fast_ids_host(cfg, batch["actions"])
+    return batch
+
+
+def stacked_step(cfg: policy.PolicyConfig, batch_size: int, accum: int, mask: Any, members: int,
+                 batch: dict | None = None, from_table: bool = False) -> tuple[Any, Any, Any, dict, float | None]:
+    """synthetic_step's tuple for `members` models stacked on a leading axis, on one device."""
+    if jax.device_count() != 1:
+        raise SystemExit(f"train.py bench: --members runs on one device; this process sees {jax.device_count()}")
+    inits = [policy.create(jax.random.PRNGKey(k), cfg) for k in range(members)]
+    params = jax.device_put(jax.tree.map(lambda *xs: jnp.stack(xs), *inits))
+    opt_state = jax.device_put(jax.tree.map(lambda *xs: jnp.stack(xs), *[optim.init(p, mask) for p in inits]))
+    batch = synthetic_batch(cfg, batch_size) if batch is None else batch
+    oc = optim.AdamWConfig(lr=1e-5, warmup_steps=0, total_steps=SYNTHETIC_TOTAL_STEPS)
+    fn = TS.make_train_step(cfg, oc, mask, accum, TS.AugmentConfig(), 0, None, from_table=from_table,
+                            members=members)
+    one = flops_per_step(cfg, oc, mask, TS.AugmentConfig(), inits[0], optim.init(inits[0], mask), batch,
+                         batch_size=batch_size, accum=accum, seed=0)
+    # the batch placed as one model's run places it (a frame table is laid out from these shardings)
+    b_sh = TS.shardings(TS.make_mesh(), inits[0], optim.init(inits[0], mask), batch)[2]
+    return fn, params, opt_state, jax.device_put(batch, b_sh), one * members if one else None
+
+
 def bench_feed(kind: str, cfg: policy.PolicyConfig, batch_size: int, accum: int, fsdp: bool, mask: Any,
-               frames: int) -> tuple[Any, Any, Any, Any, float | None]:
+               frames: int, members: int = 1) -> tuple[Any, Any, Any, Any, float | None]:
     """(step fn, params, opt state, feed(step) -> the step's data arguments, FLOPs) for `bench --feed`:
     device = one batch already on the device (the step alone); host = a batch prepared and sent from the host
     each step, as training does with --data-on-device off; table = the frame table on the device and B
-    indices sent each step (--data-on-device on). host and table read `frames` random demo-sized frames."""
+    indices sent each step (--data-on-device on). host and table read `frames` random demo-sized frames.
+    `members`: that many models stepped together on each batch (synthetic_step)."""
     if kind == "device":
-        fn, params, opt_state, dev_b, flops = synthetic_step(cfg, batch_size, accum, fsdp, mask)
+        fn, params, opt_state, dev_b, flops = synthetic_step(cfg, batch_size, accum, fsdp, mask, members=members)
         return fn, params, opt_state, lambda step: (dev_b,), flops
     batcher = Batcher(TD.RandomFrames(frames, cfg), cfg, ActionNorm(), batch_size, 0)
     fn, params, opt_state, dev_b, flops = synthetic_step(cfg, batch_size, accum, fsdp, mask,
-                                                         batcher.make(0), from_table=kind == "table")
+                                                         batcher.make(0), from_table=kind == "table",
+                                                         members=members)
     sh = jax.tree.map(lambda x: x.sharding, dev_b)
     table = device_table("on", batcher, sh) if kind == "table" else None
     return fn, params, opt_state, step_feed(batcher, table, sh), flops
+
+
+def parse_members(text: str) -> list[int]:
+    """--members '1,2' -> [1, 2]; one-line errors."""
+    try:
+        ks = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        ks = []
+    if not ks or min(ks) < 1:
+        raise SystemExit(f"train.py bench: --members wants a comma list of counts >= 1, got {text!r}")
+    return ks
 
 
 def tree_gib(tree: Any) -> float:
@@ -153,7 +194,7 @@ def time_feed(fn: Any, params: Any, opt_state: Any, feed: Any, steps: int,
     for s in range(steps):
         params, opt_state, m = fn(params, opt_state, *feed(s + 2), jnp.int32(s + 2), total)
     jax.block_until_ready(m)
-    rec.update(step_ms=(time.perf_counter() - t0) / steps * 1e3, loss=float(m["loss"]))
+    rec.update(step_ms=(time.perf_counter() - t0) / steps * 1e3, loss=float(jnp.mean(m["loss"])))   # members: mean
     return rec
 
 
@@ -179,6 +220,9 @@ def main(argv: list[str]) -> list[dict]:
                    help="device: one batch kept on the device (the step alone); host: batches prepared and sent "
                         "each step (--data-on-device off); table: gathered from a frame table on the device")
     p.add_argument("--frames", type=int, default=16384, help="--feed host|table: random frames to draw from")
+    p.add_argument("--members", default="1",
+                   help="comma list: models of this config stacked and updated together on each batch (one device); "
+                        "against 1, whether stacking seeds or substrates of one architecture fills the device better")
     p.add_argument("--barrier", default=None, metavar="DIR:N",
                    help="after warm-up, wait until N processes have reached DIR before timing, so that benches "
                         "sharing one GPU time the same seconds (bench/train_session.sh bench:sim:pair)")
@@ -189,22 +233,25 @@ def main(argv: list[str]) -> list[dict]:
     mask = TS.stage_mask(a.stage)
     peak = peak_flops(a.peak_tflops)
     recs = []
-    for B in [int(x) for x in a.batches.split(",")]:
+    members = parse_members(a.members)
+    for B, K in [(int(x), k) for x in a.batches.split(",") for k in members]:
+        name = f"b{B}" if K == 1 else f"b{B}m{K}"          # the barrier each size's processes meet at
         rec: dict[str, Any] = {"substrate": a.substrate, "scale": cfg.scale, "stage": a.stage, "batch": B,
                                "accum": a.accum, "devices": jax.local_device_count(),
                                "scan_layers": a.scan_layers, "attn_impl": a.attn_impl or "xla",
                                "device": jax.devices()[0].device_kind, "compute_dtype": dt_name, "fsdp": a.fsdp,
                                "vocab_size": cfg.language.vocab_size, "date": time.strftime("%Y-%m-%d"),
                                "git_commit": git_commit(), "command": "python train.py bench " + " ".join(argv),
-                               **({"tag": a.tag} if a.tag else {}), **({"feed": a.feed} if a.feed != "device" else {})}
+                               **({"tag": a.tag} if a.tag else {}), **({"feed": a.feed} if a.feed != "device" else {}),
+                               **({"members": K} if members != [1] else {})}
         try:
-            fn, params, opt_state, feed, flops = bench_feed(a.feed, cfg, B, a.accum, a.fsdp, mask, a.frames)
-            rec["params_m"] = policy.count_params(params) / 1e6     # before the timed steps donate the buffers
+            fn, params, opt_state, feed, flops = bench_feed(a.feed, cfg, B, a.accum, a.fsdp, mask, a.frames, K)
+            rec["params_m"] = policy.count_params(params) / K / 1e6   # per model; before the steps donate buffers
             # what the step holds before activations: fp32 masters, AdamW's two moments (frozen parts: none)
             rec["params_gb"], rec["opt_state_gb"] = tree_gib(params), tree_gib(opt_state)
-            rec.update(time_feed(fn, params, opt_state, feed, a.steps, barrier, f"b{B}"))
+            rec.update(time_feed(fn, params, opt_state, feed, a.steps, barrier, name))
             dt = rec["step_ms"] / 1e3
-            rec.update(fits=True, samples_per_s=B / dt, flops_per_step=flops,
+            rec.update(fits=True, samples_per_s=K * B / dt, flops_per_step=flops,     # over all the models
                        tflops=flops / dt / 1e12 if flops else None,
                        mfu=flops / dt / peak if flops and peak else None)
             try:
@@ -214,7 +261,7 @@ def main(argv: list[str]) -> list[dict]:
                 pass
         except Exception as e:  # noqa: BLE001 - OOM is a result here, not a crash
             if barrier and "barrier_wait_s" not in rec:
-                arrive_at_barrier(barrier[0], f"b{B}")
+                arrive_at_barrier(barrier[0], name)
             msg = str(e)
             if "RESOURCE_EXHAUSTED" not in msg and "out of memory" not in msg.lower():
                 raise

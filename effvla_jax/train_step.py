@@ -176,11 +176,13 @@ def make_loss_fn(cfg: policy.PolicyConfig, aug: AugmentConfig) -> Callable:
 def make_train_step(cfg: policy.PolicyConfig, opt_cfg: optim.AdamWConfig, mask: dict[str, bool],
                     accum: int = 1, aug: AugmentConfig = AugmentConfig(), seed: int = 0,
                     shard: tuple[Any, Any, Any] | None = None, donate: bool = True,
-                    from_table: bool = False) -> Callable:
+                    from_table: bool = False, members: int = 1) -> Callable:
     """jit(params, opt_state, batch, step, total_steps) -> (params, opt_state, metrics); with
     `from_table`, jit(params, opt_state, table, idx, step, total_steps): the batch is gathered on the
     device as rows `idx` [B] of `table` (train_data.frame_table, replicated on every device), so the host
-    sends B indices per step instead of the batch.
+    sends B indices per step instead of the batch. `members` > 1: that many models of one config updated
+    side by side on the same batch and RNG stream (params, optimiser state and metrics with a leading member
+    axis; one device, no shardings): what `train.py bench --members` times against one model at a time.
 
     batch leaves have leading size accum * micro; `step` (int32) picks the RNG stream; `total_steps`
     (int32) is the LR schedule's length, an argument rather than opt_cfg's constant so that fixing it
@@ -230,6 +232,13 @@ def make_train_step(cfg: policy.PolicyConfig, opt_cfg: optim.AdamWConfig, mask: 
         batch = jax.tree.map(lambda x: jnp.take(x, idx, axis=0), table)
         return run(params, opt_state, batch, step, total_steps)
 
+    if members > 1:
+        if shard is not None:
+            raise ValueError("make_train_step: members > 1 runs on one device, without shardings")
+        step = run_from_table if from_table else run
+        data_axes = (None, None) if from_table else (None,)
+        return jax.jit(jax.vmap(step, in_axes=(0, 0, *data_axes, None, None)),
+                       donate_argnums=(0, 1) if donate else ())
     kw: dict[str, Any] = {}
     if shard is not None:
         p_sh, o_sh, b_sh = shard
