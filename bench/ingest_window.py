@@ -61,8 +61,9 @@ def eval_name(rec: dict) -> str:
     return "_".join(p for p in parts if p)
 
 
-def plan(files: dict[str, bytes], results: Path, today: str) -> tuple[dict[Path, bytes], dict[str, list[dict]]]:
-    """(new files: target -> bytes, records to append: jsonl name -> new records)."""
+def plan(files: dict[str, bytes], results: Path, today: str
+         ) -> tuple[dict[Path, bytes], dict[str, list[dict]], set[str]]:
+    """(new files: target -> bytes, records to append: jsonl name -> new records, the names it filed)."""
     success = jsonl(files.get("policy_success.jsonl", b""))
     date = next((r["date"] for r in success if r.get("date")), today)
     by_run = {r.get("eval_run"): r for r in success if r.get("eval_run")}
@@ -70,8 +71,10 @@ def plan(files: dict[str, bytes], results: Path, today: str) -> tuple[dict[Path,
     writes: dict[Path, bytes] = {}
     appends: dict[str, list[dict]] = {}
     summaries = {}
+    filed = {"chain.log"}
     for name, data in files.items():
         if name.endswith(".jsonl") and not name.startswith("train_log_"):
+            filed.add(name)
             have = jsonl((results / name).read_bytes()) if (results / name).exists() else []
             new = [r for r in jsonl(data) if r not in have]
             if new:
@@ -82,11 +85,13 @@ def plan(files: dict[str, bytes], results: Path, today: str) -> tuple[dict[Path,
             base = eval_name(rec) if rec else Path(name).stem
             summaries[Path(name).stem] = base
             writes[results / "evals" / f"{base}_{date}.json"] = data
+            filed.add(name)
     for name, data in files.items():
         for kind, ext in (("axis", ".csv"), ("tables", ".md")):
             suffix = f"_{kind}{ext}"
             if name.endswith(suffix) and name[:-len(suffix)] in summaries:
                 writes[results / "evals" / f"{summaries[name[:-len(suffix)]]}_{kind}_{date}{ext}"] = data
+                filed.add(name)
         if name.startswith("train_log_") and name.endswith(".jsonl"):
             run = name[len("train_log_"):-len(".jsonl")]
             rec = by_ckpt_run.get(run)
@@ -94,12 +99,13 @@ def plan(files: dict[str, bytes], results: Path, today: str) -> tuple[dict[Path,
             seed = f"seed{rec['seed']}" if rec and rec.get("seed") not in (None, 0) else ""
             stem = "_".join(p for p in (run, data_tag, seed, date) if p)
             writes[results / "train_logs" / f"{stem}.jsonl.gz"] = gzip.compress(data, compresslevel=9, mtime=0)
+            filed.add(name)
     chain = files.get("chain.log")
     # an earlier poll's chain.log (before any record named the substrate) is the start of one already filed
     if chain is not None and not any(q.read_bytes().startswith(chain) for q in (results / "train_logs").glob("chain_*.log")):
         subs = "+".join(sorted({r["substrate"] for r in success}))
         writes[results / "train_logs" / f"chain_{subs + '_' if subs else ''}{date}.log"] = chain
-    return writes, appends
+    return writes, appends, filed
 
 
 def same_gzip(a: bytes, b: bytes) -> bool:
@@ -119,7 +125,7 @@ def main(argv: list[str] | None = None) -> tuple[dict[Path, bytes], dict[str, li
     if not src.is_dir():
         raise SystemExit(f"ingest_window: {src} is not a directory")
     files = window_files(src)
-    writes, appends = plan(files, results, time.strftime("%Y-%m-%d"))
+    writes, appends, filed = plan(files, results, time.strftime("%Y-%m-%d"))
     fresh = {}
     for target, data in writes.items():
         if target.exists():
@@ -133,8 +139,7 @@ def main(argv: list[str] | None = None) -> tuple[dict[Path, bytes], dict[str, li
         print(f"{'would write' if a.dry_run else 'write'} {target.relative_to(results)}")
     for name, recs in appends.items():
         print(f"{'would append' if a.dry_run else 'append'} {len(recs)} record(s) to {name}")
-    unused = sorted(set(files) - {n for n in files if n.endswith((".jsonl", ".json", "_axis.csv", "_tables.md"))}
-                    - {"chain.log"} - set(SKIPPED))
+    unused = sorted(set(files) - filed - set(SKIPPED))
     if unused:
         print(f"not filed: {', '.join(unused)}", file=sys.stderr)
     if not a.dry_run:

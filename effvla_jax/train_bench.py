@@ -66,21 +66,26 @@ def synthetic_step(cfg: policy.PolicyConfig, batch_size: int, accum: int, fsdp: 
     """(train step fn, params, optimiser state, device batch, FLOPs per step) on a synthetic batch of random
     init params and fake observations (or the host `batch` given): what `bench` times and
     bench/train_trace.py profiles. `from_table`: the step gathers its batch from a frame table. `members`:
-    that many models (inits of seeds 0..K-1) stacked and stepped together (train_step.make_train_step)."""
-    if members > 1:
-        return stacked_step(cfg, batch_size, accum, mask, members, batch, from_table)
-    params = policy.create(jax.random.PRNGKey(0), cfg)
-    opt_state = optim.init(params, mask)
-    if batch is None:
-        batch = synthetic_batch(cfg, batch_size)
-    mesh = TS.make_mesh()
-    shard = TS.shardings(mesh, params, opt_state, batch, fsdp=fsdp)
-    params, opt_state = jax.device_put(params, shard[0]), jax.device_put(opt_state, shard[1])
+    that many models (inits of seeds 0..K-1) stacked on a leading axis and stepped together on one device
+    (train_step.make_train_step); the batch is placed as one model's run places it."""
+    if members > 1 and jax.device_count() != 1:
+        raise SystemExit(f"train.py bench: --members runs on one device; this process sees {jax.device_count()}")
+    inits = [policy.create(jax.random.PRNGKey(k), cfg) for k in range(members)]
+    states = [optim.init(p, mask) for p in inits]
+    batch = synthetic_batch(cfg, batch_size) if batch is None else batch
+    shard = TS.shardings(TS.make_mesh(), inits[0], states[0], batch, fsdp=fsdp)
     oc = optim.AdamWConfig(lr=1e-5, warmup_steps=0, total_steps=SYNTHETIC_TOTAL_STEPS)
-    fn = TS.make_train_step(cfg, oc, mask, accum, TS.AugmentConfig(), 0, shard, from_table=from_table)
-    flops = flops_per_step(cfg, oc, mask, TS.AugmentConfig(), params, opt_state, batch,
+    flops = flops_per_step(cfg, oc, mask, TS.AugmentConfig(), inits[0], states[0], batch,
                            batch_size=batch_size, accum=accum, seed=0)
-    return fn, params, opt_state, jax.device_put(batch, shard[2]), flops
+    if members == 1:
+        params, opt_state = jax.device_put(inits[0], shard[0]), jax.device_put(states[0], shard[1])
+        fn = TS.make_train_step(cfg, oc, mask, accum, TS.AugmentConfig(), 0, shard, from_table=from_table)
+    else:
+        stack = lambda trees: jax.tree.map(lambda *xs: jnp.stack(xs), *trees)  # noqa: E731
+        params, opt_state = jax.device_put(stack(inits)), jax.device_put(stack(states))
+        fn = TS.make_train_step(cfg, oc, mask, accum, TS.AugmentConfig(), 0, None, from_table=from_table,
+                                members=members)
+    return fn, params, opt_state, jax.device_put(batch, shard[2]), flops * members if flops else None
 
 
 def synthetic_batch(cfg: policy.PolicyConfig, batch_size: int) -> dict:
@@ -90,25 +95,6 @@ def synthetic_batch(cfg: policy.PolicyConfig, batch_size: int) -> dict:
     if cfg.substrate == "fast":
         batch["fast_tokens"], batch["fast_mask"] = fast_ids_host(cfg, batch["actions"])
     return batch
-
-
-def stacked_step(cfg: policy.PolicyConfig, batch_size: int, accum: int, mask: Any, members: int,
-                 batch: dict | None = None, from_table: bool = False) -> tuple[Any, Any, Any, dict, float | None]:
-    """synthetic_step's tuple for `members` models stacked on a leading axis, on one device."""
-    if jax.device_count() != 1:
-        raise SystemExit(f"train.py bench: --members runs on one device; this process sees {jax.device_count()}")
-    inits = [policy.create(jax.random.PRNGKey(k), cfg) for k in range(members)]
-    params = jax.device_put(jax.tree.map(lambda *xs: jnp.stack(xs), *inits))
-    opt_state = jax.device_put(jax.tree.map(lambda *xs: jnp.stack(xs), *[optim.init(p, mask) for p in inits]))
-    batch = synthetic_batch(cfg, batch_size) if batch is None else batch
-    oc = optim.AdamWConfig(lr=1e-5, warmup_steps=0, total_steps=SYNTHETIC_TOTAL_STEPS)
-    fn = TS.make_train_step(cfg, oc, mask, accum, TS.AugmentConfig(), 0, None, from_table=from_table,
-                            members=members)
-    one = flops_per_step(cfg, oc, mask, TS.AugmentConfig(), inits[0], optim.init(inits[0], mask), batch,
-                         batch_size=batch_size, accum=accum, seed=0)
-    # the batch placed as one model's run places it (a frame table is laid out from these shardings)
-    b_sh = TS.shardings(TS.make_mesh(), inits[0], optim.init(inits[0], mask), batch)[2]
-    return fn, params, opt_state, jax.device_put(batch, b_sh), one * members if one else None
 
 
 def bench_feed(kind: str, cfg: policy.PolicyConfig, batch_size: int, accum: int, fsdp: bool, mask: Any,

@@ -44,7 +44,7 @@ def window(tmp_path: Path) -> tuple[Path, Path, list[dict]]:
              "plus_oft_tf_r4_sim_libero_spatial_axis.csv": b"axis,column\ncamera,1\n",
              "plus_expert_libero_goal.json": json.dumps({"run_dir": "/tmp/expert_grid"}).encode(),
              "train_log_oft_tf_r4_sim.jsonl": lines({"step": 10, "loss": 0.5}),
-             "policy_success.jsonl": lines(*recs), "gpu_monitor.csv": b"# time\n", "stray.bin": b"\0"}
+             "policy_success.jsonl": lines(*recs), "gpu_monitor.csv": b"# time\n", "stray.bin": b"\0", "notes.json": b"{}"}
     buf = io.BytesIO()
     with tarfile.open(fileobj=buf, mode="w:gz") as tar:
         for name, data in inner.items():
@@ -63,7 +63,7 @@ def test_a_window_is_filed_under_the_records_names_and_each_record_once(tmp_path
     ingest.main([str(src), "--results", str(results), "--dry-run"])
     assert sorted(p.name for p in results.iterdir()) == ["policy_success.jsonl"]          # --dry-run writes nothing
     fresh, appends = ingest.main([str(src), "--results", str(results)])
-    assert "not filed: stray.bin" in capsys.readouterr().err
+    assert "not filed: notes.json, stray.bin" in capsys.readouterr().err      # said, not dropped in silence
     evals = sorted(p.name for p in (results / "evals").iterdir())
     assert evals == ["oft_tf_r4_sim_so_libero_spatial_2026-12-25.json",
                      "oft_tf_r4_sim_so_plus_libero_spatial_2026-12-25.json",
